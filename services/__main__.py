@@ -1,0 +1,3 @@
+from daslam.cli import app
+
+app(prog_name="daslam")
