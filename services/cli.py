@@ -150,3 +150,25 @@ def slam_eval(bag: Annotated[Path, typer.Argument(help="ROS 1 bag with /scan and
     for k, v in result.items():
         table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
     Console().print(table)
+
+
+@app.command()
+def bench(quick: Annotated[bool, typer.Option(help="Shorter runs")] = False,
+          json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures as JSON")] = None,
+          config: ConfigOpt = None, set_: SetOpt = None) -> None:
+    """Measure the pipeline's parts and print a table (see docs/performance.md)."""
+    from daslam import bench as bench_mod
+
+    _logging("WARNING")
+    cfg = resolve(config, sets=set_)
+    figures: dict = {}
+    figures.update(bench_mod.codec())
+    figures.update(bench_mod.sim_step(cfg, steps=2000 if quick else 10000))
+    table = Table(title="daslam bench")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for k, v in figures.items():
+        table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
+    Console().print(table)
+    if json_out:
+        json_out.write_text(json.dumps(figures, indent=2))

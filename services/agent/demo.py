@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from daslam.launch import Launch, free_endpoint
+from daslam.maps import load_map
+from daslam.plots import plot_run
 from daslam.shared.config import DaslamConfig
 from daslam.shared.transport import open_session
 
@@ -47,6 +49,7 @@ def drive_demo(cfg: DaslamConfig, map_name: str, seconds: float, seed: int, out:
                 steps = int(round(seconds / cfg.sim.control_period_s))
                 path = 0.0
                 prev = reset.sim.start_pose
+                truth_xy, odom_xy = [prev[:2]], [prev[:2]]
                 min_range = math.inf
                 collided = False
                 t_steps = time.perf_counter()
@@ -56,6 +59,8 @@ def drive_demo(cfg: DaslamConfig, map_name: str, seconds: float, seed: int, out:
                     frame, truth = out_.frame, out_.truth
                     path += math.hypot(truth.x_m - prev[0], truth.y_m - prev[1])
                     prev = (truth.x_m, truth.y_m)
+                    truth_xy.append(prev)
+                    odom_xy.append(frame.odom[:2])
                     r = frame.ranges_array()
                     min_range = min(min_range, float(r[np.isfinite(r)].min(initial=math.inf)))
                     if frame.collided:
@@ -65,6 +70,7 @@ def drive_demo(cfg: DaslamConfig, map_name: str, seconds: float, seed: int, out:
                 odo_err = math.hypot(frame.odom_x_m - truth.x_m, frame.odom_y_m - truth.y_m)
             finally:
                 client.close()
+    png = _picture(run_dir / "run.png", map_name, np.array(truth_xy), np.array(odom_xy), frame, truth)
     return {
         "map": map_name,
         "steps": client.seq,
@@ -78,4 +84,18 @@ def drive_demo(cfg: DaslamConfig, map_name: str, seconds: float, seed: int, out:
         "steps_per_s": client.seq / wall_steps if wall_steps > 0 else 0.0,
         "wall_time_s": time.perf_counter() - t0,
         "run_dir": str(run_dir),
+        "picture": str(png),
     }
+
+
+def _picture(path: Path, map_name: str, truth_xy, odom_xy, frame, truth) -> Path:
+    m = load_map(map_name)
+    r = frame.ranges_array()
+    a = frame.geometry.angles() + truth.theta_rad
+    ok = np.isfinite(r)
+    scan = np.stack([truth.x_m + r[ok] * np.cos(a[ok]), truth.y_m + r[ok] * np.sin(a[ok])], axis=1)
+    x0, y0 = m.origin_x_m, m.origin_y_m
+    extent = (x0, x0 + m.width * m.resolution_m, y0, y0 + m.height * m.resolution_m)
+    background = np.where(m.solid, 0.0, 1.0)
+    return plot_run(path, f"{m.name}: {len(truth_xy) - 1} steps", background, extent,
+                    {"ground truth": truth_xy, "wheel odometry": odom_xy}, scan, (truth.x_m, truth.y_m, truth.theta_rad))

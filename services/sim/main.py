@@ -91,14 +91,14 @@ class Simulator:
 
     def _observe(self, v, w, collided, clearance) -> tuple[msg.Frame, msg.Truth]:
         ranges = self.world.scan(self.rng)
-        ox, oy, oth = self.world.odometry.pose
-        t = self.world.time_s
+        ox, oy, oth = (float(v) for v in self.world.odometry.pose)
+        t = float(self.world.time_s)
         frame = msg.Frame(episode=self.episode, seq=self.seq, sim_time_s=t, odom_x_m=ox, odom_y_m=oy,
                           odom_theta_rad=oth, v_mps=v, w_radps=w, collided=collided, geometry=self.geometry,
                           ranges=ranges.tobytes())
-        x, y, th = self.world.pose
+        x, y, th = (float(v) for v in self.world.pose)
         truth = msg.Truth(episode=self.episode, seq=self.seq, sim_time_s=t, x_m=x, y_m=y, theta_rad=th,
-                          clearance_m=clearance)
+                          clearance_m=float(clearance))
         return frame, truth
 
     def close(self) -> None:
