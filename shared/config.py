@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -96,8 +96,12 @@ class SlamConfig(Section):
     odom_sd_floor_theta_rad: float = Field(math.radians(1.0), gt=0)
     odom_sd_theta_per_rad: float = Field(0.15, ge=0)
     odom_sd_theta_per_m: float = Field(0.10, ge=0)
-    odom_jump_m: float = Field(1.0, gt=0, description="An odometry step longer than this is a glitch: re-anchored")
-    odom_jump_rad: float = Field(1.2, gt=0)
+    odom_jump_m: float = Field(1.0, gt=0, description="Odometry step beyond this + max speed * dt: a glitch, re-anchored")
+    odom_jump_rad: float = Field(1.2, gt=0, description="... or beyond this + max turn rate * dt")
+    odom_max_speed_mps: float = Field(2.0, gt=0)
+    odom_max_turn_radps: float = Field(4.0, gt=0)
+    match_recovery_window_xy_m: float = Field(0.6, ge=0, description="A weak match is retried over this window")
+    match_recovery_window_theta_rad: float = Field(math.radians(30), ge=0)
     # loop closure
     loop_min_keyframe_gap: int = Field(40, ge=2, description="Candidates are at least this many keyframes older")
     loop_search_radius_m: float = Field(4.0, gt=0, description="Candidates' keyframes lie this near the estimate")
@@ -107,8 +111,15 @@ class SlamConfig(Section):
     loop_window_xy_m: float = Field(1.5, gt=0)
     loop_window_theta_rad: float = Field(math.radians(20), gt=0)
     loop_step_theta_rad: float = Field(math.radians(0.5), gt=0)
-    loop_block_cells: int = Field(4, ge=1, description="Branch-and-bound block size of the loop search")
+    loop_max_levels: int = Field(5, ge=0, description="Branch-and-bound pyramid depth (blocks of 2^l cells)")
     loop_min_score: float = Field(0.55, ge=0, le=1, description="Mean field value to accept a loop closure")
+    loop_wide_after_keyframes: int = Field(20, ge=1, description="No loop closed for this many keyframes: ...")
+    loop_wide_every_keyframes: int = Field(5, ge=1, description="... search wide on every Nth keyframe")
+    loop_wide_radius_m: float = Field(10.0, gt=0)
+    loop_wide_window_xy_m: float = Field(5.0, gt=0)
+    loop_wide_window_theta_rad: float = Field(math.radians(30), gt=0)
+    loop_wide_min_score: float = Field(0.6, ge=0, le=1)
+    loop_wide_max_candidates: int = Field(3, ge=0)
     loop_min_points: int = Field(60, ge=3)
     loop_sd_floor_xy_m: float = Field(0.02, gt=0)
     loop_sd_floor_theta_rad: float = Field(math.radians(0.5), gt=0)
@@ -140,6 +151,22 @@ class AgentConfig(Section):
     step_timeout_s: float = Field(10.0, gt=0, description="Deadline for a frame/state after a command")
 
 
+class RecordConfig(Section):
+    """Recording with Rerun (shared/recording.py, docs/recording.md). Off by default: costs nothing when off."""
+
+    enabled: bool = Field(False, description="Record this run's services to Rerun")
+    run_dir: Optional[str] = Field(None, description="Folder of the <service>-<world>.rrd files (the run folder)")
+    recording_id: Optional[str] = Field(None, description="One id per run, shared by every process (default: "
+                                        "derived from run_dir)")
+    connect_viewer: Optional[str] = Field(None, description="Stream to a running viewer at this gRPC URL "
+                                          "instead of writing files, e.g. rerun+http://127.0.0.1:9876/proxy")
+    grid_every_frames: int = Field(10, ge=1, description="Log the occupancy grid every N frames")
+    trajectory_every_frames: int = Field(5, ge=1, description="Log the trajectories every N frames")
+    graph_every_frames: int = Field(10, ge=1, description="Log the pose graph at most every N frames")
+    scan_every_frames: int = Field(1, ge=1, description="Log the LiDAR scan every N frames")
+    flush_timeout_s: float = Field(10.0, gt=0, description="Deadline of the flush at exit")
+
+
 class DaslamConfig(BaseSettings):
     """Root configuration; sections per service."""
 
@@ -150,6 +177,7 @@ class DaslamConfig(BaseSettings):
     sim: SimConfig = SimConfig()
     slam: SlamConfig = SlamConfig()
     agent: AgentConfig = AgentConfig()
+    record: RecordConfig = RecordConfig()
 
     @model_validator(mode="after")
     def _check(self) -> "DaslamConfig":
@@ -179,10 +207,14 @@ def _deep_merge(base: dict, top: dict) -> dict:
     return out
 
 
+RESERVED_ENV = frozenset({"DASLAM_CONFIG", "DASLAM_LOG"})
+"""Environment variables of daslam that are not config fields: the config file and the log level."""
+
+
 def _env_layer(environ: dict[str, str]) -> dict:
     layer: dict = {}
     for name, value in environ.items():
-        if not name.startswith("DASLAM_") or name in ("DASLAM_CONFIG",):
+        if not name.startswith("DASLAM_") or name in RESERVED_ENV:
             continue
         path = name[len("DASLAM_") :].lower().split("__")
         node = layer

@@ -39,6 +39,7 @@ class WorldClient:
         self.session, self.world, self.with_slam, self.timeout_s = session, world, with_slam, timeout_s
         self.episode = 0
         self.seq = 0
+        self.rejected = 0
         self._q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         q = self._q
         self._declared = [
@@ -109,7 +110,11 @@ class WorldClient:
                     f"world {self.world}: no {' or '.join(missing)} for episode {self.episode} seq {self.seq} "
                     f"within {self.timeout_s:.1f} s; is the {who[missing[0]]} service alive?"
                 ) from None
-            m = msg.decode(data, kinds[kind])
+            try:
+                m = msg.decode(data, kinds[kind])
+            except msg.MessageDecodeError:
+                self.rejected += 1  # someone else's garbage on our keys: count it, keep waiting
+                continue
             if m.episode == self.episode and m.seq == self.seq:
                 want[kind] = m
         return StepOutcome(want["frame"], want["truth"], want.get("state"))

@@ -53,7 +53,7 @@ class Odometry:
         dist = math.hypot(dx, dy)
         sd_trans = self.k_trans * math.sqrt(dist)
         sd_head = math.sqrt(self.k_head_m**2 * dist + self.k_head_rad**2 * abs(dth))
-        e_trans, e_head = rng.normal(0.0, 1.0, 2)
+        e_trans, e_head = (float(e) for e in rng.normal(0.0, 1.0, 2))  # python floats: msgspec rejects np.float64
         scale = 1.0 + (sd_trans * e_trans / dist if dist > 1e-12 else 0.0)
         noisy = (dx * scale, dy * scale, wrap(dth + sd_head * e_head))
         self.pose = compose(self.pose, noisy)
