@@ -6,6 +6,7 @@ import json
 import logging
 import os
 import sys
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -89,18 +90,29 @@ def sim(config: ConfigOpt = None, router: RouterOpt = None, world: WorldOpt = No
 
 
 # --- main job ------------------------------------------------------------------------------------------------
+RecordOpt = Annotated[bool, typer.Option("--record", help="Record every service to Rerun: one .rrd per service in "
+                                                          "the run folder (daslam replay RUN_DIR)")]
+ViewerOpt = Annotated[Optional[str], typer.Option("--connect-viewer", help="Stream the recording to a running Rerun "
+                                                  "viewer at this gRPC URL instead (rerun+http://HOST:9876/proxy)")]
+
+
 @app.command()
 def run(config: ConfigOpt = None, set_: SetOpt = None,
         map_name: Annotated[str, typer.Option("--map", help="Built-in map name or map_server YAML")] = "env2",
         seconds: Annotated[float, typer.Option(help="Simulated seconds to drive")] = 20.0,
         seed: Annotated[int, typer.Option(help="Seed of the episode")] = 0,
         out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/run-<time>)")] = None,
-        json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the summary as JSON")] = None) -> None:
+        json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the summary as JSON")] = None,
+        record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """The main job: start a router and a world, drive the robot, print what it saw, stop everything."""
     from daslam.agent.demo import drive_demo
+    from daslam.shared import recording
 
     _logging("WARNING")
     cfg = resolve(config, sets=set_)
+    if record or connect_viewer:
+        out = out or recording.default_run_dir()
+        cfg = recording.from_flags(cfg, record, connect_viewer, out)
     summary = drive_demo(cfg, map_name, seconds, seed, out)
     _print_summary(summary)
     if json_out:
@@ -172,3 +184,165 @@ def bench(quick: Annotated[bool, typer.Option(help="Shorter runs")] = False,
     Console().print(table)
     if json_out:
         json_out.write_text(json.dumps(figures, indent=2))
+
+
+@app.command()
+def replay(run_dir: Annotated[Path, typer.Argument(help="Run folder with the .rrd recordings of a --record run")],
+           summary: Annotated[bool, typer.Option("--summary",
+                                                 help="Print what the recordings hold (no viewer)")] = False,
+           json_out: Annotated[Optional[Path], typer.Option("--json", help="With --summary: write it as JSON")] = None,
+           render: Annotated[Optional[Path], typer.Option("--render", help="Render the run's end to a PNG "
+                                                          "(map view + metrics, from the recorded data)")] = None,
+           print_command: Annotated[bool, typer.Option("--print-command", help="Print the viewer command only")]
+           = False) -> None:
+    """Open the Rerun viewer on all of a run's recordings together, or summarise them headless (--summary)."""
+    from daslam import replay as replay_mod
+
+    _logging("WARNING")
+    try:
+        if summary or json_out:
+            info = replay_mod.summarize(run_dir)
+            replay_mod.print_summary(info)
+            if json_out:
+                json_out.write_text(json.dumps(info, indent=2))
+        if render:
+            console.print(f"wrote {replay_mod.render(run_dir, render)}")
+        if print_command:
+            print(" ".join(replay_mod.viewer_command(run_dir)))
+        if not (summary or json_out or render or print_command):
+            code = replay_mod.open_viewer(run_dir)
+            if code:
+                _fail(f"the viewer exited with code {code}", 1)
+    except FileNotFoundError as exc:
+        _fail(str(exc), 1)
+
+
+# --- supervisor: up / status / down (services/supervisor.py, docs/agents.md) ---------------------------------
+@app.command()
+def up(worlds: Annotated[Optional[int], typer.Option("--worlds", min=1, max=64,
+                                                     help="Worlds to start (w0..w{K-1}), each a sim + a slam")] = None,
+       router: RouterOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
+       out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/up-<time>)")] = None,
+       timeout: Annotated[Optional[float], typer.Option(min=1, help="Readiness deadline in s")] = None) -> None:
+    """Start the router and K worlds under supervisord (foreground); print "ready"; Ctrl-C stops all."""
+    from daslam import supervisor as sup
+    from daslam.shared.transport import ServiceUnavailable
+
+    _logging("WARNING")
+    cfg = resolve(config, router, sets=set_)
+    try:
+        code = sup.up(cfg, worlds or cfg.supervisor.worlds, out, timeout, echo=lambda m: print(m, flush=True))
+    except (sup.SupervisorError, ServiceUnavailable) as exc:
+        _fail(str(exc), 1)
+    raise typer.Exit(code)
+
+
+@app.command()
+def status(json_: Annotated[bool, typer.Option("--json", help="Print JSON")] = False) -> None:
+    """Name, state and pid of every process of the running `daslam up` (exit 1 if none runs)."""
+    from daslam import supervisor as sup
+
+    try:
+        st = sup.status()
+    except sup.SupervisorError as exc:
+        _fail(str(exc), 1)
+    if json_:
+        print(json.dumps(st, indent=2))
+        return
+    table = Table(title=f"daslam up at {st['endpoint']} ({st['run_dir']})")
+    for col in ("name", "state", "pid", "description"):
+        table.add_column(col)
+    for p in st["processes"]:
+        table.add_row(p["name"], p["state"], str(p["pid"] or "-"), p["description"])
+    Console().print(table)
+
+
+@app.command()
+def down(timeout: Annotated[float, typer.Option(min=1, help="Deadline for everything to stop, s")] = 30.0) -> None:
+    """Stop the running `daslam up` (every process, then supervisord); exit 1 if none runs."""
+    from daslam import supervisor as sup
+
+    try:
+        rec = sup.down(timeout)
+    except sup.SupervisorError as exc:
+        _fail(str(exc), 1)
+    print(f"stopped the daslam up of {rec['run_dir']}")
+
+
+# --- agents: train / eval (services/agent/train.py, evaluate.py) ---------------------------------------------
+class Reward(str, Enum):
+    mc = "mc"
+    ub = "ub"
+
+
+ConnectOpt = Annotated[Optional[str], typer.Option(
+    "--connect", help="Use the worlds w0.. behind this router instead of starting services")]
+
+
+@app.command()
+def train(reward: Annotated[Reward, typer.Option(help="mc (map completeness) or ub (uncertainty)")] = Reward.mc,
+          map_name: Annotated[Optional[str], typer.Option("--map", help="Built-in map or map_server YAML")] = None,
+          steps: Annotated[Optional[int], typer.Option(min=1, help="Total timesteps (a resumed run continues "
+                                                               "toward it)")] = None,
+          worlds: Annotated[Optional[int], typer.Option(min=1, max=64, help="Worlds stepped concurrently")] = None,
+          out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/train-<reward>-<time>)")] = None,
+          resume: Annotated[Optional[Path], typer.Option(help="Checkpoint .zip to continue", exists=True,
+                                                         dir_okay=False)] = None,
+          seed: Annotated[Optional[int], typer.Option(help="Seed")] = None,
+          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None) -> None:
+    """Train a PPO agent (SB3 defaults) on N worlds; TensorBoard, Monitor CSV, checkpoints in the run folder."""
+    from daslam.shared.transport import ServiceUnavailable
+
+    _logging("WARNING")
+    sets = list(set_ or []) + [f"train.reward={reward.value}"]
+    for name, value in (("map", map_name), ("total_timesteps", steps), ("worlds", worlds), ("seed", seed)):
+        if value is not None:
+            sets.append(f"train.{name}={value}")
+    cfg = resolve(config, sets=sets)
+    from daslam.agent.train import train as train_fn
+
+    try:
+        summary = train_fn(cfg, out, resume, connect, echo=lambda m: console.print(m))
+    except (ServiceUnavailable, FileNotFoundError, ValueError) as exc:
+        _fail(str(exc), 1)
+    _print_table(f"daslam train ({cfg.train.reward} on {cfg.train.map})", summary)
+
+
+@app.command("eval")
+def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) or a PPO model .zip")] = "mc",
+          map_name: Annotated[str, typer.Option("--map", help="Built-in map or map_server YAML")] = "env2",
+          runs: Annotated[Optional[int], typer.Option(min=1, help="Runs (default eval.runs = 10)")] = None,
+          out: Annotated[Optional[Path], typer.Option(help="Folder for each run's map (YAML+PGM, PNG) and "
+                                                           "trajectories (TUM)")] = None,
+          json_out: Annotated[Optional[Path], typer.Option("--json", help="Write {summary, runs} as JSON")] = None,
+          reward: Annotated[Optional[Reward], typer.Option(help="Observation kind of a .zip without a config "
+                                                                "beside it")] = None,
+          seed: Annotated[Optional[int], typer.Option(help="Seed of run 0 (run i: seed + i)")] = None,
+          budget: Annotated[Optional[float], typer.Option(min=0.1, help="Simulated-time budget per run, s")] = None,
+          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None) -> None:
+    """Evaluate an agent: N runs with the deterministic policy; summary and per-run metrics."""
+    from daslam.agent.evaluate import AgentNotFound, evaluate
+    from daslam.shared.transport import ServiceUnavailable
+
+    _logging("WARNING")
+    sets = list(set_ or [])
+    if seed is not None:
+        sets.append(f"eval.seed={seed}")
+    if budget is not None:
+        sets.append(f"eval.budget_s={budget}")
+    cfg = resolve(config, sets=sets)
+    try:
+        report = evaluate(cfg, agent, map_name, runs, out, json_out, connect, reward.value if reward else None,
+                          echo=lambda m: console.print(m))
+    except (AgentNotFound, ServiceUnavailable, ValueError) as exc:
+        _fail(str(exc), 1)
+    _print_table(f"daslam eval of {report['agent']} on {map_name}", report["summary"])
+
+
+def _print_table(title: str, values: dict) -> None:
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in values.items():
+        table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
+    Console().print(table)

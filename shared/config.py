@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -91,8 +91,8 @@ class SlamConfig(Section):
     match_sd_max_xy_m: float = Field(1.0, gt=0)
     match_sd_max_theta_rad: float = Field(0.5, gt=0)
     # odometry factor noise: sd = floor + per_m * distance + per_rad * |rotation|
-    odom_sd_floor_xy_m: float = Field(0.02, gt=0)
-    odom_sd_xy_per_m: float = Field(0.15, ge=0)
+    odom_sd_floor_xy_m: float = Field(0.01, gt=0)
+    odom_sd_xy_per_m: float = Field(0.05, ge=0)
     odom_sd_floor_theta_rad: float = Field(math.radians(1.0), gt=0)
     odom_sd_theta_per_rad: float = Field(0.15, ge=0)
     odom_sd_theta_per_m: float = Field(0.10, ge=0)
@@ -107,7 +107,7 @@ class SlamConfig(Section):
     loop_search_radius_m: float = Field(4.0, gt=0, description="Candidates' keyframes lie this near the estimate")
     loop_max_candidates: int = Field(2, ge=0, description="Candidates tried per keyframe (bounded work)")
     loop_every_keyframes: int = Field(1, ge=1, description="Search on every Nth keyframe")
-    loop_submap_keyframes: int = Field(10, ge=0, description="Neighbours on each side in a candidate's submap")
+    loop_submap_keyframes: int = Field(25, ge=0, description="Neighbours on each side in a candidate's submap")
     loop_window_xy_m: float = Field(1.5, gt=0)
     loop_window_theta_rad: float = Field(math.radians(20), gt=0)
     loop_step_theta_rad: float = Field(math.radians(0.5), gt=0)
@@ -118,7 +118,7 @@ class SlamConfig(Section):
     loop_wide_radius_m: float = Field(10.0, gt=0)
     loop_wide_window_xy_m: float = Field(5.0, gt=0)
     loop_wide_window_theta_rad: float = Field(math.radians(30), gt=0)
-    loop_wide_min_score: float = Field(0.6, ge=0, le=1)
+    loop_wide_min_score: float = Field(0.7, ge=0, le=1)
     loop_wide_max_candidates: int = Field(3, ge=0)
     loop_min_points: int = Field(60, ge=3)
     loop_sd_floor_xy_m: float = Field(0.02, gt=0)
@@ -149,21 +149,58 @@ class AgentConfig(Section):
     collision_reward: float = -100.0
     max_episode_steps: int = Field(1000, ge=1, description="Training truncation (paper: 1000)")
     step_timeout_s: float = Field(10.0, gt=0, description="Deadline for a frame/state after a command")
+    entropy_scale_nats: float = Field(20.0, gt=0, description="UB observation: pose entropy / this, clipped to [-1, 1]")
+
+
+class TrainConfig(Section):
+    """``daslam train`` (services/agent/train.py): SB3 PPO with its default hyper-parameters, as the paper."""
+
+    reward: Literal["mc", "ub"] = "mc"
+    map: str = Field("env1", description="Training map (paper: Env-1)")
+    total_timesteps: int = Field(6_000_000, ge=1, description="Total env steps, across all worlds (paper: 6e6)")
+    worlds: int = Field(1, ge=1, le=64, description="Worlds stepped concurrently (one sub-env each)")
+    seed: int = 0
+    checkpoint_every_steps: int = Field(100_000, ge=1, description="Checkpoint period in env steps (all worlds)")
+    ppo: dict[str, Any] = Field(default_factory=dict, description="Overrides of SB3 PPO defaults (empty = paper)")
+    torch_threads: int = Field(1, ge=1, description="torch.set_num_threads (2 threads on 2 cores: 15x slower)")
+    progress_bar: bool = True
+
+
+class EvalConfig(Section):
+    """``daslam eval`` (services/agent/evaluate.py)."""
+
+    runs: int = Field(10, ge=1, description="Runs per map (paper: 10)")
+    seed: int = 0
+    budget_s: float = Field(1500.0, gt=0, description="Simulated-time budget of one run")
+    full_coverage: float = Field(0.99, gt=0, le=1, description="A run ends when this share of observable cells is known")
+    deterministic: bool = True
+
+
+class SupervisorConfig(Section):
+    """``daslam up`` (services/supervisor.py): supervisord settings per program."""
+
+    worlds: int = Field(1, ge=1, le=64)
+    startretries: int = Field(5, ge=0)
+    startsecs: int = Field(1, ge=0, description="A program must stay up this long to count as started")
+    stopwaitsecs: int = Field(10, ge=1, description="SIGINT, then SIGKILL after this long")
+    ready_timeout_s: float = Field(60.0, gt=0, description="Deadline for every liveliness token after start")
 
 
 class RecordConfig(Section):
     """Recording with Rerun (shared/recording.py, docs/recording.md). Off by default: costs nothing when off."""
 
     enabled: bool = Field(False, description="Record this run's services to Rerun")
-    run_dir: Optional[str] = Field(None, description="Folder of the <service>-<world>.rrd files (the run folder)")
-    recording_id: Optional[str] = Field(None, description="One id per run, shared by every process (default: "
+    run_dir: str | None = Field(None, description="Folder of the <service>-<world>.rrd files (the run folder)")
+    recording_id: str | None = Field(None, description="One id per run, shared by every process (default: "
                                         "derived from run_dir)")
-    connect_viewer: Optional[str] = Field(None, description="Stream to a running viewer at this gRPC URL "
+    connect_viewer: str | None = Field(None, description="Stream to a running viewer at this gRPC URL "
                                           "instead of writing files, e.g. rerun+http://127.0.0.1:9876/proxy")
     grid_every_frames: int = Field(10, ge=1, description="Log the occupancy grid every N frames")
     trajectory_every_frames: int = Field(5, ge=1, description="Log the trajectories every N frames")
     graph_every_frames: int = Field(10, ge=1, description="Log the pose graph at most every N frames")
     scan_every_frames: int = Field(1, ge=1, description="Log the LiDAR scan every N frames")
+    batch_frames: int = Field(20, ge=1, description="Per-frame data (poses, scans, time series) is sent as "
+                              "columns every N frames (5-10x cheaper than one log call each)")
     flush_timeout_s: float = Field(10.0, gt=0, description="Deadline of the flush at exit")
 
 
@@ -177,6 +214,9 @@ class DaslamConfig(BaseSettings):
     sim: SimConfig = SimConfig()
     slam: SlamConfig = SlamConfig()
     agent: AgentConfig = AgentConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+    supervisor: SupervisorConfig = SupervisorConfig()
     record: RecordConfig = RecordConfig()
 
     @model_validator(mode="after")
@@ -207,8 +247,9 @@ def _deep_merge(base: dict, top: dict) -> dict:
     return out
 
 
-RESERVED_ENV = frozenset({"DASLAM_CONFIG", "DASLAM_LOG"})
-"""Environment variables of daslam that are not config fields: the config file and the log level."""
+RESERVED_ENV = frozenset({"DASLAM_CONFIG", "DASLAM_LOG", "DASLAM_STATE_DIR"})
+"""Environment variables of daslam that are not config fields: the config file, the log level and the folder where
+``daslam up`` records itself (services/supervisor.py)."""
 
 
 def _env_layer(environ: dict[str, str]) -> dict:

@@ -18,10 +18,12 @@ from collections import Counter
 import numpy as np
 
 from daslam.maps import MapError, OccupancyMap, load_map
+from daslam.shared import entities as ent
 from daslam.shared import keys
 from daslam.shared import messages as msg
 from daslam.shared.config import DaslamConfig
 from daslam.shared.node import Node
+from daslam.shared.recording import open_recorder, scan_points
 
 from .world import World
 
@@ -105,13 +107,26 @@ class Simulator:
         self.world.close()
 
 
+def record_frame(rec, frame: msg.Frame, x: float, y: float, theta: float) -> None:
+    """Log one frame (true pose, scan in the map frame from the true pose, command, collision) to ``rec``."""
+    rec.set_time(frame.sim_time_s, frame.seq, frame.episode)
+    rec.pose(ent.TRUTH, x, y, theta)
+    if rec.due("scan"):
+        rec.scan(scan_points(x, y, theta, frame.ranges_array(), frame.geometry))
+    rec.action(frame.v_mps, frame.w_radps)
+    if frame.collided:
+        rec.event(f"collision at seq {frame.seq} (episode {frame.episode})", "WARN")
+
+
 def main(cfg: DaslamConfig) -> None:
     world = cfg.world
     sim = Simulator(cfg)
     free = cfg.sim.mode == "free"
     tick_s = cfg.sim.control_period_s / cfg.sim.real_time_factor
     latest = (0.0, 0.0)
-    with Node(cfg.zenoh.router_endpoint, world, keys.SIM, cfg.zenoh.lease_ms) as node:
+    # the recorder is closed (flushed) last, after the node, also when the loop ends by SIGINT/SIGTERM
+    with open_recorder(cfg, keys.SIM) as rec, Node(cfg.zenoh.router_endpoint, world, keys.SIM,
+                                                   cfg.zenoh.lease_ms) as node:
         node.install_signal_handlers()
         node.subscribe("cmd", keys.sim_cmd(world))
         node.serve("reset", keys.sim_reset(world))
@@ -123,6 +138,8 @@ def main(cfg: DaslamConfig) -> None:
         def publish(frame: msg.Frame, truth: msg.Truth) -> None:
             node.put("frame", msg.encode(frame))
             node.put("truth", msg.encode(truth))
+            if rec.enabled:
+                record_frame(rec, frame, truth.x_m, truth.y_m, truth.theta_rad)
 
         next_tick = time.monotonic() + tick_s
         while node.running:
@@ -135,6 +152,9 @@ def main(cfg: DaslamConfig) -> None:
                     reply = msg.SimResetReply(episode=-1, ok=False, error=str(exc))
                 node.reply(ev.payload, msg.encode(reply))
                 latest, next_tick = (0.0, 0.0), time.monotonic() + tick_s
+                if rec.enabled and reply.ok:
+                    record_frame(rec, msg.decode(reply.frame, msg.Frame), *reply.start_pose)
+                    rec.event(f"reset: episode {reply.episode} at {tuple(round(v, 2) for v in reply.start_pose)}")
             elif ev is not None and ev.input == "cmd":
                 try:
                     cmd = msg.decode(ev.payload, msg.Cmd)

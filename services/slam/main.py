@@ -15,10 +15,12 @@ from collections import Counter
 
 import numpy as np
 
+from daslam.shared import entities as ent
 from daslam.shared import keys
 from daslam.shared import messages as msg
 from daslam.shared.config import DaslamConfig
 from daslam.shared.node import Node
+from daslam.shared.recording import open_recorder
 
 from .core import Slam
 
@@ -80,10 +82,46 @@ class SlamService:
             rejected_frames=int(sum(self.rejected.values()) + est.rejected), status=est.status)
 
 
+class SlamRecording:
+    """Logs the SLAM's output after each frame: estimated pose, metrics, and rate-limited grid, trajectory and pose
+    graph (at once after a loop closure). ``SlamService`` itself knows nothing of it."""
+
+    def __init__(self, rec, service: SlamService):
+        self.rec, self.service = rec, service
+        self.loops = -1
+
+    def __call__(self, state: msg.SlamState, grid: msg.Grid | None = None) -> None:
+        rec, slam = self.rec, self.service.slam
+        rec.set_time(state.sim_time_s, state.seq, state.episode)
+        rec.pose(ent.ESTIMATE, state.x_m, state.y_m, state.theta_rad, trail=False)
+        rec.scalar(ent.COMPLETENESS, state.completeness)
+        rec.scalar(ent.ENTROPY, state.entropy)
+        rec.scalar(ent.D_OPT, state.d_opt)
+        if rec.due("grid"):
+            if grid is not None:
+                rec.grid(grid.cells_array(), grid.info)
+            else:
+                rec.grid(slam.grid_cells(), slam.grid_info())
+        loop_closed = state.loop_closures != self.loops
+        if rec.due("trajectory") or loop_closed:
+            kf = slam.trajectory()
+            rec.trajectory(ent.ESTIMATE, np.vstack([kf[:, :2], [[state.x_m, state.y_m]]]))
+        if rec.due("graph") or loop_closed:
+            rec.graph(slam.trajectory()[:, :2], slam.graph_edges())
+            rec.scalar(ent.KEYFRAMES, state.keyframes)
+            rec.scalar(ent.LOOP_CLOSURES, state.loop_closures)
+            if loop_closed and self.loops >= 0 and state.loop_closures > self.loops:
+                rec.event(f"loop closure ({state.loop_closures} so far, {state.keyframes} keyframes)")
+        self.loops = state.loop_closures
+
+
 def main(cfg: DaslamConfig) -> None:
     world = cfg.world
     service = SlamService(cfg)
-    with Node(cfg.zenoh.router_endpoint, world, keys.SLAM, cfg.zenoh.lease_ms) as node:
+    # the recorder is closed (flushed) last, after the node, also when the loop ends by SIGINT/SIGTERM
+    with open_recorder(cfg, keys.SLAM) as rec, Node(cfg.zenoh.router_endpoint, world, keys.SLAM,
+                                                    cfg.zenoh.lease_ms) as node:
+        record = SlamRecording(rec, service)
         node.install_signal_handlers()
         node.subscribe("frame", keys.sim_frame(world))
         node.serve("reset", keys.slam_reset(world))
@@ -107,12 +145,17 @@ def main(cfg: DaslamConfig) -> None:
                     node.put("state", msg.encode(state))
                 if grid is not None:
                     node.put("grid", msg.encode(grid))
+                if rec.enabled and state is not None:
+                    record(state, grid)
             elif ev.input == "reset":
                 try:
                     reply = service.handle_reset(msg.decode(ev.payload.payload.to_bytes(), msg.SlamReset))
                 except msg.MessageDecodeError as exc:
                     reply = msg.SlamResetReply(episode=-1, ok=False, error=str(exc))
                 node.reply(ev.payload, msg.encode(reply))
+                if rec.enabled and reply.ok and reply.state:
+                    record.loops = -1
+                    record(msg.decode(reply.state, msg.SlamState))
             elif ev.input == "grid_now":
                 node.reply(ev.payload, msg.encode(service.grid(-1)))
         log.info("slam of world %s stopping; rejected frames: %s", world, dict(service.rejected))

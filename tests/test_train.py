@@ -1,0 +1,119 @@
+"""Training smoke run (2 worlds, real services), resume, evaluation and the main job's function."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daslam.agent import evaluate as evaluate_mod
+from daslam.agent.evaluate import AgentNotFound, resolve_agent
+from daslam.launch import free_endpoint
+from daslam.maps import load_map
+from daslam.shared import config as config_mod
+
+pytestmark = pytest.mark.integration
+
+
+def daslam(*args: str, tmp: Path, timeout: float = 240.0) -> subprocess.CompletedProcess:
+    env = {**os.environ, "DASLAM_STATE_DIR": str(tmp / "state")}  # never reuse a user's `daslam up`
+    env.pop("DASLAM_CONFIG", None)
+    return subprocess.run([sys.executable, "-m", "daslam", *args], capture_output=True, text=True, env=env,
+                          timeout=timeout, cwd=tmp)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """2048 PPO steps over 2 worlds (4 rollouts of 256 per world), services started by the command itself."""
+    tmp = tmp_path_factory.mktemp("train")
+    res = daslam("train", "--reward", "mc", "--map", "env1", "--steps", "2048", "--worlds", "2", "--out", "run",
+                 "--set", "train.ppo.n_steps=256", "--set", "train.checkpoint_every_steps=1024",
+                 "--set", "train.progress_bar=false", tmp=tmp)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return tmp / "run"
+
+
+def test_training_writes_a_model_that_loads_and_acts(trained):
+    from stable_baselines3 import PPO
+
+    for name in ("model.zip", "config.yaml", "monitor.monitor.csv"):
+        assert (trained / name).is_file(), name
+    assert list((trained / "tb").glob("ppo_*/events.out.tfevents.*")), "TensorBoard logs"
+    ckpts = sorted((trained / "checkpoints").glob("ppo_mc_*_steps.zip"))
+    assert [c.name for c in ckpts] == ["ppo_mc_1024_steps.zip", "ppo_mc_2048_steps.zip"]
+    cfg = config_mod.load(trained / "config.yaml", environ={})
+    assert cfg.train.reward == "mc" and cfg.train.worlds == 2 and cfg.train.total_timesteps == 2048
+    with open(trained / "monitor.monitor.csv") as f:
+        assert f.readline().startswith("#")  # the Monitor's JSON header line
+        rows = list(csv.DictReader(f))
+    assert rows and {"r", "l", "t", "completeness", "path_length_m"} <= set(rows[0])
+    model = PPO.load(trained / "model.zip", device="cpu")
+    assert model.num_timesteps == 2048
+    action, _ = model.predict(np.zeros(9, dtype=np.float32), deterministic=True)
+    assert int(action) in (0, 1, 2)
+
+
+def test_resume_continues_toward_the_total(trained, tmp_path):
+    from stable_baselines3 import PPO
+
+    ckpt = trained / "checkpoints" / "ppo_mc_1024_steps.zip"
+    res = daslam("train", "--reward", "mc", "--map", "env1", "--steps", "1536", "--worlds", "1", "--out", "resumed",
+                 "--resume", str(ckpt), "--set", "train.progress_bar=false", tmp=tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    model = PPO.load(tmp_path / "resumed" / "model.zip", device="cpu")
+    assert model.num_timesteps == 1024 + 512  # two more rollouts of 256 with 1 world, reset_num_timesteps=False
+
+
+def test_eval_writes_json_maps_and_trajectories(trained, tmp_path):
+    res = daslam("eval", "--agent", str(trained / "model.zip"), "--map", "env2", "--runs", "2", "--budget", "4",
+                 "--out", "ev", "--json", "ev.json", tmp=tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    report = json.loads((tmp_path / "ev.json").read_text())
+    s = report["summary"]
+    for key in ("path_length_m", "time_s", "avg_entropy", "completeness", "completeness_literal"):
+        assert key in s and f"{key}_std" in s
+    assert s["runs"] == 2 and s["collisions"] in (0, 1, 2) and report["reward"] == "mc"
+    runs = report["runs"]
+    assert [r["seed"] for r in runs] == [0, 1] and [r["start_index"] for r in runs] == [0, 1]
+    assert runs[0]["start_pose"] != runs[1]["start_pose"], "start poses cycle through the map's list"
+    for r in runs:
+        assert r["end"] in ("collision", "coverage", "budget") and r["time_s"] <= 4.0 + 1e-9
+        assert 0 < r["completeness"] <= 1
+    run0 = tmp_path / "ev" / "run-00"
+    m = load_map(run0 / "map.yaml")  # map_server format, readable by our (and ROS') loader
+    assert m.occupied.any() and m.free.any()
+    tum = np.loadtxt(run0 / "truth.tum")
+    assert tum.shape[1] == 8 and len(tum) == runs[0]["steps"] + 1
+    assert np.loadtxt(run0 / "estimate.tum").shape == tum.shape
+    assert (run0 / "map.png").stat().st_size > 1000
+
+
+def test_main_job_writes_a_png(trained, tmp_path):
+    cfg = config_mod.load(overrides={"zenoh": {"router_endpoint": free_endpoint()}}, environ={})
+    out = evaluate_mod.main_job(cfg, map_name="env2", agent=str(trained / "model.zip"), budget_s=3.0,
+                                out=tmp_path / "job", echo=lambda *_: None)
+    assert Path(out["png"]).is_file() and out["time_s"] <= 3.0 + 1e-9 and "completeness" in out
+
+
+def test_missing_shipped_model_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluate_mod, "models_dir", lambda: tmp_path)
+    with pytest.raises(AgentNotFound, match="daslam train --reward mc"):
+        resolve_agent("mc")
+    with pytest.raises(AgentNotFound, match="no such file"):
+        resolve_agent(str(tmp_path / "x.zip"))
+    (tmp_path / "y.zip").write_bytes(b"")
+    with pytest.raises(AgentNotFound, match="--reward"):
+        resolve_agent(str(tmp_path / "y.zip"))
+
+
+def test_eval_of_a_missing_shipped_model_exits_non_zero(tmp_path):
+    if (evaluate_mod.models_dir() / "ub.zip").exists():
+        pytest.skip("models/ub.zip is shipped")
+    res = daslam("eval", "--agent", "ub", "--map", "env2", tmp=tmp_path, timeout=60)
+    assert res.returncode == 1 and "ub.zip is missing" in res.stderr.replace("\n", "")
