@@ -99,12 +99,41 @@ ViewerOpt = Annotated[Optional[str], typer.Option("--connect-viewer", help="Stre
 @app.command()
 def run(config: ConfigOpt = None, set_: SetOpt = None,
         map_name: Annotated[str, typer.Option("--map", help="Built-in map name or map_server YAML")] = "env2",
-        seconds: Annotated[float, typer.Option(help="Simulated seconds to drive")] = 20.0,
+        agent: Annotated[str, typer.Option(help="mc, ub (shipped in models/) or a PPO model .zip")] = "mc",
+        seconds: Annotated[Optional[float], typer.Option(help="Simulated-time budget (default eval.budget_s)")] = None,
         seed: Annotated[int, typer.Option(help="Seed of the episode")] = 0,
         out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/run-<time>)")] = None,
         json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the summary as JSON")] = None,
         record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
-    """The main job: start a router and a world, drive the robot, print what it saw, stop everything."""
+    """The main job: start everything, run the shipped MC agent on Env-2, print the metrics, write a PNG of the map
+    with the trajectory, stop everything."""
+    from daslam.agent.evaluate import AgentNotFound, main_job
+    from daslam.shared import recording
+
+    _logging("WARNING")
+    cfg = resolve(config, sets=set_)
+    if record or connect_viewer:
+        out = out or recording.default_run_dir()
+        cfg = recording.from_flags(cfg, record, connect_viewer, out)
+    try:
+        summary = main_job(cfg, map_name, agent=agent, seed=seed, out=out, budget_s=seconds,
+                           echo=lambda text: console.print(text))
+    except AgentNotFound as exc:
+        _fail(str(exc), 1)
+    _print_summary(summary)
+    if json_out:
+        json_out.write_text(json.dumps(summary, indent=2))
+
+
+@app.command()
+def drive(config: ConfigOpt = None, set_: SetOpt = None,
+          map_name: Annotated[str, typer.Option("--map", help="Built-in map name or map_server YAML")] = "env2",
+          seconds: Annotated[float, typer.Option(help="Simulated seconds to drive")] = 20.0,
+          seed: Annotated[int, typer.Option(help="Seed of the episode")] = 0,
+          out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/run-<time>)")] = None,
+          json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the summary as JSON")] = None,
+          record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
+    """Simulator only: start a router and a sim, drive with a wall-avoiding reflex, print what it saw, stop."""
     from daslam.agent.demo import drive_demo
     from daslam.shared import recording
 
@@ -223,13 +252,18 @@ def up(worlds: Annotated[Optional[int], typer.Option("--worlds", min=1, max=64,
                                                      help="Worlds to start (w0..w{K-1}), each a sim + a slam")] = None,
        router: RouterOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
        out: Annotated[Optional[Path], typer.Option(help="Run folder (default runs/up-<time>)")] = None,
-       timeout: Annotated[Optional[float], typer.Option(min=1, help="Readiness deadline in s")] = None) -> None:
+       timeout: Annotated[Optional[float], typer.Option(min=1, help="Readiness deadline in s")] = None,
+       record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Start the router and K worlds under supervisord (foreground); print "ready"; Ctrl-C stops all."""
     from daslam import supervisor as sup
+    from daslam.shared import recording
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
     cfg = resolve(config, router, sets=set_)
+    if record or connect_viewer:
+        out = out or recording.default_run_dir("up")
+        cfg = recording.from_flags(cfg, record, connect_viewer, out)
     try:
         code = sup.up(cfg, worlds or cfg.supervisor.worlds, out, timeout, echo=lambda m: print(m, flush=True))
     except (sup.SupervisorError, ServiceUnavailable) as exc:
@@ -289,8 +323,10 @@ def train(reward: Annotated[Reward, typer.Option(help="mc (map completeness) or 
           resume: Annotated[Optional[Path], typer.Option(help="Checkpoint .zip to continue", exists=True,
                                                          dir_okay=False)] = None,
           seed: Annotated[Optional[int], typer.Option(help="Seed")] = None,
-          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None) -> None:
+          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
+          record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Train a PPO agent (SB3 defaults) on N worlds; TensorBoard, Monitor CSV, checkpoints in the run folder."""
+    from daslam.shared import recording
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
@@ -299,6 +335,9 @@ def train(reward: Annotated[Reward, typer.Option(help="mc (map completeness) or 
         if value is not None:
             sets.append(f"train.{name}={value}")
     cfg = resolve(config, sets=sets)
+    if record or connect_viewer:
+        out = out or recording.default_run_dir(f"train-{reward.value}")
+        cfg = recording.from_flags(cfg, record, connect_viewer, out)
     from daslam.agent.train import train as train_fn
 
     try:
@@ -319,9 +358,11 @@ def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) 
                                                                 "beside it")] = None,
           seed: Annotated[Optional[int], typer.Option(help="Seed of run 0 (run i: seed + i)")] = None,
           budget: Annotated[Optional[float], typer.Option(min=0.1, help="Simulated-time budget per run, s")] = None,
-          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None) -> None:
+          connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
+          record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Evaluate an agent: N runs with the deterministic policy; summary and per-run metrics."""
     from daslam.agent.evaluate import AgentNotFound, evaluate
+    from daslam.shared import recording
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
@@ -331,6 +372,9 @@ def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) 
     if budget is not None:
         sets.append(f"eval.budget_s={budget}")
     cfg = resolve(config, sets=sets)
+    if record or connect_viewer:
+        out = out or recording.default_run_dir("eval")
+        cfg = recording.from_flags(cfg, record, connect_viewer, out)
     try:
         report = evaluate(cfg, agent, map_name, runs, out, json_out, connect, reward.value if reward else None,
                           echo=lambda m: console.print(m))

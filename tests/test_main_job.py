@@ -20,14 +20,25 @@ def daslam_script() -> str:
     return found
 
 
-def test_daslam_run_drives_the_robot_and_reports(tmp_path):
+def test_daslam_run_runs_the_shipped_mc_agent_and_writes_the_map(tmp_path):
     out = tmp_path / "summary.json"
-    proc = subprocess.run([daslam_script(), "run", "--seconds", "10", "--out", str(tmp_path / "run"),
+    proc = subprocess.run([daslam_script(), "run", "--seconds", "20", "--out", str(tmp_path / "run"),
+                           "--json", str(out)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads(out.read_text())
+    assert summary["map"] == "env2" and summary["agent"].endswith("mc.zip")
+    assert summary["path_length_m"] > 0.1 and 0.0 < summary["completeness"] <= 1.0
+    assert "completeness" in proc.stdout  # the metrics table is printed
+    assert Path(summary["png"]).stat().st_size > 10_000  # the map with the trajectory
+    assert (tmp_path / "run" / "config.yaml").exists()  # the resolved config is in the run folder
+
+
+def test_daslam_drive_runs_the_simulator_alone(tmp_path):
+    out = tmp_path / "summary.json"
+    proc = subprocess.run([daslam_script(), "drive", "--seconds", "10", "--out", str(tmp_path / "run"),
                            "--json", str(out)], capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads(out.read_text())
     assert summary["steps"] >= 1 and summary["path_length_m"] > 0.1
-    assert "path_length_m" in proc.stdout  # the table is printed
-    assert (tmp_path / "run" / "config.yaml").exists()  # the resolved config is in the run folder
     logs = sorted(p.name for p in (tmp_path / "run").glob("*.log"))
     assert logs == ["router.log", "sim-w0.log"]

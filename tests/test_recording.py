@@ -151,12 +151,12 @@ def test_recorded_lockstep_run_reads_back_and_a_sigtermed_service_file_is_comple
 
 
 @pytest.mark.integration
-def test_run_record_flag_writes_the_services_recordings(tmp_path):
+def test_drive_record_flag_writes_the_sim_recording(tmp_path):
     out = tmp_path / "run"
-    result = CliRunner().invoke(app, ["run", "--map", "env1", "--seconds", "1", "--out", str(out), "--record"])
+    result = CliRunner().invoke(app, ["drive", "--map", "env1", "--seconds", "1", "--out", str(out), "--record"])
     assert result.exit_code == 0, result.output
     summary = replay.summarize(out)
-    assert list(summary["files"]) == ["sim-w0.rrd"]  # `run` drives the sim alone
+    assert list(summary["files"]) == ["sim-w0.rrd"]  # `drive` runs the sim alone
     tr = summary["files"]["sim-w0.rrd"]["entities"][ent.scan(W)]["time_range"]
     assert tr[ent.STEP] == (0, 10)
 

@@ -117,3 +117,17 @@ def test_eval_of_a_missing_shipped_model_exits_non_zero(tmp_path):
         pytest.skip("models/ub.zip is shipped")
     res = daslam("eval", "--agent", "ub", "--map", "env2", tmp=tmp_path, timeout=60)
     assert res.returncode == 1 and "ub.zip is missing" in res.stderr.replace("\n", "")
+
+
+def test_eval_record_writes_every_services_recording(trained, tmp_path):
+    from daslam import replay
+    from daslam.shared import entities as ent
+
+    out = tmp_path / "eval"
+    res = daslam("eval", "--agent", str(trained / "model.zip"), "--map", "env1", "--runs", "1", "--budget", "3",
+                 "--out", str(out), "--record", tmp=tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    summary = replay.summarize(out)
+    assert {"agent-w0.rrd", "sim-w0.rrd", "slam-w0.rrd"} <= set(summary["files"])
+    agent = summary["files"]["agent-w0.rrd"]["entities"]
+    assert any(path.startswith(f"/w0") and "reward" in path for path in agent), sorted(agent)

@@ -33,7 +33,7 @@ def reflex(ranges: np.ndarray, range_max: float) -> tuple[float, float]:
 
 def drive_demo(cfg: DaslamConfig, map_name: str, seconds: float, seed: int, out: Path | None) -> dict:
     run_dir = out or Path("runs") / datetime.now().strftime("run-%Y%m%d-%H%M%S")
-    if cfg.zenoh.router_endpoint == cfg.model_fields["zenoh"].default.router_endpoint:
+    if cfg.zenoh.router_endpoint == type(cfg).model_fields["zenoh"].default.router_endpoint:
         cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"router_endpoint": free_endpoint()})})
     t0 = time.perf_counter()
     with Launch(cfg, run_dir) as launch:

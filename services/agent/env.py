@@ -22,6 +22,8 @@ import zenoh
 from gymnasium import spaces
 
 from daslam.shared import config as config_mod
+from daslam.shared import entities as ent
+from daslam.shared import recording
 from daslam.shared import keys
 from daslam.shared import messages as msg
 from daslam.shared.config import DaslamConfig
@@ -258,6 +260,7 @@ class ActiveSlamEnv(gym.Env):
         self.last_info: dict = {}  # a copy of the newest info (the vectorised env reuses it after a failure)
         self._trajectory: list[tuple[float, float, float, float]] = []  # (t, x, y, th) of the SLAM estimate
         self._truth_trajectory: list[tuple[float, float, float, float]] = []
+        self._rec = recording.open_recorder(cfg, ent.AGENT, self.world)  # a no-op unless cfg.record.enabled
 
     # --- connection --------------------------------------------------------------------------------------------
     @property
@@ -391,6 +394,12 @@ class ActiveSlamEnv(gym.Env):
             self._active = False
         info = self._info(frame, state, (truth.x_m, truth.y_m, truth.theta_rad), reward_term=float(term),
                           action=ACTION_NAMES[self._pending])
+        if self._rec.enabled:
+            self._rec.set_time(frame.sim_time_s, frame.seq, frame.episode)
+            self._rec.action(*ACTIONS[self._pending], index=self._pending)
+            self._rec.reward(reward)
+            if collided:
+                self._rec.event(f"collision at step {self._steps}", "WARN")
         self.last_info = dict(info)
         return self._obs(frame, state), reward, terminated, truncated, info
 
@@ -426,6 +435,7 @@ class ActiveSlamEnv(gym.Env):
         if self._closed:
             return
         self._closed = True
+        self._rec.close()
         if self._client is not None:
             try:
                 self._client.close()
