@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import sys
 from enum import Enum
 from pathlib import Path
@@ -51,6 +52,16 @@ def resolve(config: Path | None, router: str | None = None, world: str | None = 
         return config_mod.load(config, overrides)
     except ConfigError as exc:
         _fail(str(exc))
+
+
+def _interruptible() -> None:
+    """SIGINT and SIGTERM both raise KeyboardInterrupt, so a command that started services stops them on either
+    (also when it was started in the background of a shell, which leaves SIGINT ignored)."""
+    def interrupt(signum, _frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
 
 
 def _fail(message: str, code: int = 2) -> None:
@@ -111,6 +122,7 @@ def run(config: ConfigOpt = None, set_: SetOpt = None,
     from daslam.shared import recording
 
     _logging("WARNING")
+    _interruptible()
     cfg = resolve(config, sets=set_)
     if record or connect_viewer:
         out = out or recording.default_run_dir()
@@ -138,6 +150,7 @@ def drive(config: ConfigOpt = None, set_: SetOpt = None,
     from daslam.shared import recording
 
     _logging("WARNING")
+    _interruptible()
     cfg = resolve(config, sets=set_)
     if record or connect_viewer:
         out = out or recording.default_run_dir()
@@ -330,6 +343,7 @@ def train(reward: Annotated[Reward, typer.Option(help="mc (map completeness) or 
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
+    _interruptible()
     sets = list(set_ or []) + [f"train.reward={reward.value}"]
     for name, value in (("map", map_name), ("total_timesteps", steps), ("worlds", worlds), ("seed", seed)):
         if value is not None:
@@ -366,6 +380,7 @@ def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) 
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
+    _interruptible()
     sets = list(set_ or [])
     if seed is not None:
         sets.append(f"eval.seed={seed}")
