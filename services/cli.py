@@ -64,6 +64,17 @@ def _interruptible() -> None:
     signal.signal(signal.SIGTERM, interrupt)
 
 
+def _recording(cfg: DaslamConfig, record: bool, connect_viewer: str | None, out: Path | None,
+               prefix: str) -> tuple[DaslamConfig, Path | None]:
+    """Apply ``--record`` / ``--connect-viewer`` (before the run writes its config): a run folder is then needed."""
+    from daslam.shared import recording
+
+    if not (record or connect_viewer):
+        return cfg, out
+    out = out or recording.default_run_dir(prefix)
+    return recording.from_flags(cfg, record, connect_viewer, out), out
+
+
 def _fail(message: str, code: int = 2) -> None:
     console.print(f"[bold red]error:[/] {message}")
     raise typer.Exit(code)
@@ -119,14 +130,11 @@ def run(config: ConfigOpt = None, set_: SetOpt = None,
     """The main job: start everything, run the shipped MC agent on Env-2, print the metrics, write a PNG of the map
     with the trajectory, stop everything."""
     from daslam.agent.evaluate import AgentNotFound, main_job
-    from daslam.shared import recording
 
     _logging("WARNING")
     _interruptible()
     cfg = resolve(config, sets=set_)
-    if record or connect_viewer:
-        out = out or recording.default_run_dir()
-        cfg = recording.from_flags(cfg, record, connect_viewer, out)
+    cfg, out = _recording(cfg, record, connect_viewer, out, "run")
     try:
         summary = main_job(cfg, map_name, agent=agent, seed=seed, out=out, budget_s=seconds,
                            echo=lambda text: console.print(text))
@@ -147,14 +155,11 @@ def drive(config: ConfigOpt = None, set_: SetOpt = None,
           record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Simulator only: start a router and a sim, drive with a wall-avoiding reflex, print what it saw, stop."""
     from daslam.agent.demo import drive_demo
-    from daslam.shared import recording
 
     _logging("WARNING")
     _interruptible()
     cfg = resolve(config, sets=set_)
-    if record or connect_viewer:
-        out = out or recording.default_run_dir()
-        cfg = recording.from_flags(cfg, record, connect_viewer, out)
+    cfg, out = _recording(cfg, record, connect_viewer, out, "run")
     summary = drive_demo(cfg, map_name, seconds, seed, out)
     _print_summary(summary)
     if json_out:
@@ -269,14 +274,11 @@ def up(worlds: Annotated[Optional[int], typer.Option("--worlds", min=1, max=64,
        record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Start the router and K worlds under supervisord (foreground); print "ready"; Ctrl-C stops all."""
     from daslam import supervisor as sup
-    from daslam.shared import recording
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
     cfg = resolve(config, router, sets=set_)
-    if record or connect_viewer:
-        out = out or recording.default_run_dir("up")
-        cfg = recording.from_flags(cfg, record, connect_viewer, out)
+    cfg, out = _recording(cfg, record, connect_viewer, out, "up")
     try:
         code = sup.up(cfg, worlds or cfg.supervisor.worlds, out, timeout, echo=lambda m: print(m, flush=True))
     except (sup.SupervisorError, ServiceUnavailable) as exc:
@@ -339,7 +341,6 @@ def train(reward: Annotated[Reward, typer.Option(help="mc (map completeness) or 
           connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
           record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Train a PPO agent (SB3 defaults) on N worlds; TensorBoard, Monitor CSV, checkpoints in the run folder."""
-    from daslam.shared import recording
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
@@ -349,9 +350,7 @@ def train(reward: Annotated[Reward, typer.Option(help="mc (map completeness) or 
         if value is not None:
             sets.append(f"train.{name}={value}")
     cfg = resolve(config, sets=sets)
-    if record or connect_viewer:
-        out = out or recording.default_run_dir(f"train-{reward.value}")
-        cfg = recording.from_flags(cfg, record, connect_viewer, out)
+    cfg, out = _recording(cfg, record, connect_viewer, out, f"train-{reward.value}")
     from daslam.agent.train import train as train_fn
 
     try:
@@ -376,7 +375,6 @@ def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) 
           record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Evaluate an agent: N runs with the deterministic policy; summary and per-run metrics."""
     from daslam.agent.evaluate import AgentNotFound, evaluate
-    from daslam.shared import recording
     from daslam.shared.transport import ServiceUnavailable
 
     _logging("WARNING")
@@ -387,9 +385,7 @@ def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) 
     if budget is not None:
         sets.append(f"eval.budget_s={budget}")
     cfg = resolve(config, sets=sets)
-    if record or connect_viewer:
-        out = out or recording.default_run_dir("eval")
-        cfg = recording.from_flags(cfg, record, connect_viewer, out)
+    cfg, out = _recording(cfg, record, connect_viewer, out, "eval")
     try:
         report = evaluate(cfg, agent, map_name, runs, out, json_out, connect, reward.value if reward else None,
                           echo=lambda m: console.print(m))
