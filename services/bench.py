@@ -177,3 +177,241 @@ def learner_ceiling(steps: int) -> dict:
     rate = model.num_timesteps / (time.perf_counter() - t0)
     env.close()
     return {"learner_ceiling_steps_per_s": rate}
+
+
+# --- the lock-step pipeline ----------------------------------------------------------------------------------
+def _service_pids(launch) -> dict[str, int]:
+    return {p.name: p.popen.pid for p in launch.procs}
+
+
+def _rss_mb(pids: dict[str, int]) -> dict[str, float]:
+    import os
+
+    import psutil
+
+    out = {name: psutil.Process(pid).memory_info().rss / 2**20 for name, pid in pids.items()}
+    out["agent"] = psutil.Process(os.getpid()).memory_info().rss / 2**20
+    return out
+
+
+def lockstep(cfg: DaslamConfig, worlds: int, steps: int, run_dir, rss_every: int = 0) -> dict:
+    """Aggregate lock-step steps/s through the VecEnv over ``worlds`` worlds (router, sim and SLAM processes),
+    random paper actions on env1, resets included. With ``rss_every``, also the services' memory over time."""
+    from daslam.agent.vec_env import ZenohVecEnv, world_ids
+    from daslam.launch import Launch, free_endpoint
+
+    cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"router_endpoint": free_endpoint()})})
+    ids = world_ids(worlds)
+    rss: list[tuple[int, dict[str, float]]] = []
+    with Launch(cfg, run_dir) as launch:
+        launch.router()
+        for w in ids:
+            launch.service("sim", w)
+            launch.service("slam", w)
+        launch.wait_ready()
+        venv = ZenohVecEnv(cfg, ids, reward="mc", map="env1", seed=0)
+        try:
+            rng = np.random.default_rng(0)
+            venv.reset()
+            for _ in range(max(1, 200 // worlds)):  # warm-up: JIT caches, map cache, Zenoh routes
+                venv.step(rng.integers(0, 3, worlds))
+            done, t0 = 0, time.perf_counter()
+            while done < steps:
+                venv.step(rng.integers(0, 3, worlds))
+                done += worlds
+                if rss_every and done % rss_every < worlds:
+                    rss.append((done, _rss_mb(_service_pids(launch))))
+            rate = done / (time.perf_counter() - t0)
+        finally:
+            venv.close()
+    return {"steps_per_s": rate, "rss": rss}
+
+
+def rss_summary(samples: list[tuple[int, dict[str, float]]]) -> dict:
+    """Memory after the last sample, and whether any process kept growing (more than 10 MB and 10% over the
+    second half of the run)."""
+    if not samples:
+        return {"rss_mb": None, "rss_growing": None}
+    last = samples[-1][1]
+    mid = samples[len(samples) // 2][1]
+    growing = {name: last[name] - mid[name] > max(10.0, 0.1 * mid[name]) for name in last}
+    return {"rss_mb": {k.split("-")[0]: round(v, 1) for k, v in last.items()}, "rss_growing": any(growing.values()),
+            "rss_growing_by_process": growing}
+
+
+# --- training ------------------------------------------------------------------------------------------------
+def train_throughput(cfg: DaslamConfig, steps: int, run_dir) -> dict:
+    """End-to-end PPO training steps/s over 2 worlds (SB3 defaults, one torch thread)."""
+    from daslam.agent.train import train
+
+    tc = cfg.train.model_copy(update={"total_timesteps": steps, "worlds": 2, "progress_bar": False,
+                                      "checkpoint_every_steps": 10 * steps})
+    summary = train(cfg.model_copy(update={"train": tc}), out=run_dir, echo=lambda *_: None)
+    return {"train_steps_per_s": summary["steps_per_s"]}
+
+
+# --- SLAM ----------------------------------------------------------------------------------------------------
+def slam_latency(cfg: DaslamConfig, targets=(1000, 5000), window: int = 100, map_name: str = "env3",
+                 max_steps: int = 400_000, budget_s: float | None = None) -> dict:
+    """Per-frame SLAM update time (``Slam.process`` including keyframe, loop-closure and re-render work) around
+    ``targets`` keyframes, on a long drive of the wall-avoiding reflex in the sim (same episode throughout).
+    A target not reached within ``budget_s`` of wall time gives None."""
+    from daslam.agent.demo import reflex
+    from daslam.sim.main import Simulator
+    from daslam.slam.core import Slam
+
+    sim = Simulator(cfg)
+    reply = sim.handle_reset(msg.SimReset(episode=1, map=map_name, seed=0))
+    slam = Slam(cfg.slam)
+    slam.reset(reply.start_pose, reply.grid, msg.unpack_mask(reply.observable, reply.grid))
+    frame = msg.decode(reply.frame, msg.Frame)
+    times: dict[int, list[float]] = {t: [] for t in targets}
+    curve: list[tuple[int, float]] = []  # (keyframes, ms) of every frame, thinned for the plot
+    keyframes, seq, stuck = 1, 0, 0
+    goal = max(targets) + window
+    t_start = time.perf_counter()
+    while keyframes < goal and seq < max_steps:
+        if budget_s is not None and time.perf_counter() - t_start > budget_s:
+            break
+        ranges = frame.ranges_array()
+        v, w = (0.0, 0.6) if stuck > 0 else reflex(ranges, frame.geometry.range_max_m)
+        stuck = max(0, stuck - 1)
+        seq += 1
+        frame, _ = sim.step(v, w, seq)
+        if frame.collided:
+            stuck = 10  # turn in place away from the wall, then drive on
+        t0 = time.perf_counter()
+        est = slam.process(frame.ranges_array(), frame.geometry, frame.odom, frame.sim_time_s)
+        dt_ms = 1e3 * (time.perf_counter() - t0)
+        keyframes = est.keyframes
+        for t in targets:
+            if abs(keyframes - t) <= window:
+                times[t].append(dt_ms)
+        if seq % 10 == 0 or est.loop_closed:
+            curve.append((keyframes, dt_ms))
+    sim.close()
+    out: dict = {"slam_frames": seq, "slam_keyframes_reached": keyframes, "slam_curve": curve}
+    for t in targets:
+        label = f"{t / 1000:g}k"
+        vals = times[t]
+        out[f"slam_update_ms_p50_{label}"] = float(np.percentile(vals, 50)) if vals else None
+        out[f"slam_update_ms_p99_{label}"] = float(np.percentile(vals, 99)) if vals else None
+    return out
+
+
+def slam_offline(cfg: DaslamConfig, bag, relations, t_max_s: float | None = None) -> dict:
+    """Offline speed on a real log: log duration / runtime (``slam_offline_realtime_factor``)."""
+    from daslam.slam.offline import run_slam_eval
+
+    res = run_slam_eval(bag, relations, cfg.slam, progress=False, t_max_s=t_max_s)
+    return {"slam_offline_realtime_factor": res["realtime_factor"], "slam_offline_trans_err_m": res["trans_err_mean_m"],
+            "slam_offline_log_s": res["data_duration_s"]}
+
+
+# --- the whole benchmark -------------------------------------------------------------------------------------
+def shared_data() -> "Path":
+    """../shared/data beside the checkout (absent for a user who cloned only the project)."""
+    from pathlib import Path
+
+    return Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def run_all(cfg: DaslamConfig, quick: bool, work_dir, plots_dir=None, echo=print) -> dict:
+    """Every figure of docs/performance.md in one run on this machine; ``quick`` shortens every run."""
+    import platform
+    from pathlib import Path
+
+    import psutil
+
+    work_dir = Path(work_dir)
+    n = 2000 if quick else 10000
+    fig: dict = {"quick": quick, "machine": f"{platform.machine()}, {psutil.cpu_count()} cores, "
+                                           f"{psutil.virtual_memory().total / 2**30:.0f} GiB, Python {platform.python_version()}"}
+    notes: list[str] = []
+
+    def stage(name, fn, *args, **kwargs):
+        echo(f"bench: {name} ...")
+        t0 = time.perf_counter()
+        result = fn(*args, **kwargs)
+        echo(f"bench: {name} done in {time.perf_counter() - t0:.0f} s")
+        return result
+
+    fig.update(stage("codec", codec))
+    fig.update(stage("sim step", sim_step, cfg, steps=n))
+    fig.update(stage("in-process sim + SLAM", inprocess, cfg, n))
+    per_world = {}
+    for k in (1, 2, 4):
+        res = stage(f"lock-step, {k} world(s)", lockstep, cfg, k, n, work_dir / f"lockstep-{k}",
+                    rss_every=(n // 10 if k == 1 else 0))
+        per_world[k] = res["steps_per_s"]
+        fig[f"lockstep_steps_per_s_{k}world{'s' if k > 1 else ''}"] = res["steps_per_s"]
+        if k == 1:
+            fig.update(rss_summary(res["rss"]))
+            fig["rss_after_steps"] = n
+    fig["transport_efficiency"] = fig["lockstep_steps_per_s_1world"] / fig["inprocess_steps_per_s"]
+    fig["transport_overhead_us"] = 1e6 * (1 / fig["lockstep_steps_per_s_1world"] - 1 / fig["inprocess_steps_per_s"])
+    from daslam.launch import Launch, free_endpoint
+
+    rcfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_copy(update={"router_endpoint": free_endpoint()})})
+    with Launch(rcfg, work_dir / "rtt") as launch:
+        launch.router()
+        launch.wait_ready()
+        fig.update(stage("Zenoh round trip", zenoh_rtt, rcfg.zenoh.router_endpoint))
+    fig["transport_overhead_over_rtt"] = fig["transport_overhead_us"] / fig["zenoh_rtt_us"]
+    train_steps = 4096 if quick else 16384
+    fig.update(stage("PPO learner ceiling", learner_ceiling, train_steps))
+    fig.update(stage("PPO training, 2 worlds", train_throughput, cfg, train_steps, work_dir / "train"))
+    fig["train_efficiency"] = fig["train_steps_per_s"] / fig["learner_ceiling_steps_per_s"]
+    fig["hours_for_6e6_steps"] = 6e6 / fig["train_steps_per_s"] / 3600
+    lat = stage("SLAM update vs keyframes", slam_latency, cfg, window=50 if quick else 100,
+                budget_s=90.0 if quick else None)
+    curve = lat.pop("slam_curve")
+    fig.update(lat)
+    for key in ("slam_update_ms_p50_5k", "slam_update_ms_p50_1k"):
+        if fig[key] is None:
+            notes.append(f"{key[:-7]}*_{key[-2:]}: {lat['slam_keyframes_reached']} keyframes reached within the "
+                         "--quick budget of 90 s")
+    intel = shared_data() / "slam" / "intel.sort.bag"
+    if intel.exists():
+        fig.update(stage("SLAM offline on Intel", slam_offline, cfg, intel, intel.with_suffix("").with_suffix(".relations"),
+                         t_max_s=300.0 if quick else None))
+        if quick:
+            notes.append("slam_offline_realtime_factor: first 300 s of the Intel log (--quick)")
+    else:
+        fig["slam_offline_realtime_factor"] = None
+        notes.append(f"slam_offline_realtime_factor: {intel} is absent")
+    fig["notes"] = notes
+    if plots_dir is not None:
+        plot(per_world, curve, Path(plots_dir))
+    return fig
+
+
+def plot(per_world: dict[int, float], curve: list[tuple[int, float]], plots_dir) -> None:
+    """The growth curves: steps/s against worlds, SLAM update time against keyframes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plots_dir.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+    ks = sorted(per_world)
+    ax.plot(ks, [per_world[k] for k in ks], "o-", label="lock-step, random policy")
+    ax.axhline(5, color="grey", ls="--", label="original ROS + Gazebo ceiling (5/s)")
+    ax.set_xlabel("worlds")
+    ax.set_ylabel("aggregate steps/s")
+    ax.set_xticks(ks)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(plots_dir / "perf_worlds.png")
+    plt.close(fig)
+    if curve:
+        kf, ms = np.array(curve).T
+        fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
+        ax.scatter(kf, ms, s=2, alpha=0.4)
+        ax.set_yscale("log")
+        ax.set_xlabel("keyframes in the graph")
+        ax.set_ylabel("SLAM update per frame (ms)")
+        fig.tight_layout()
+        fig.savefig(plots_dir / "perf_slam.png")
+        plt.close(fig)

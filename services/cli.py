@@ -212,23 +212,29 @@ def slam_eval(bag: Annotated[Path, typer.Argument(help="ROS 1 bag with /scan and
 
 
 @app.command()
-def bench(quick: Annotated[bool, typer.Option(help="Shorter runs")] = False,
+def bench(quick: Annotated[bool, typer.Option(help="Shorter runs (same keys, within 5 minutes)")] = False,
           json_out: Annotated[Optional[Path], typer.Option("--json", help="Write the figures as JSON")] = None,
+          plots: Annotated[Optional[Path], typer.Option(help="Write the growth curves (PNG) into this folder")] = None,
           config: ConfigOpt = None, set_: SetOpt = None) -> None:
-    """Measure the pipeline's parts and print a table (see docs/performance.md)."""
+    """Measure the whole pipeline against its limits and print a table (see docs/performance.md)."""
+    import tempfile
+
     from daslam import bench as bench_mod
 
     _logging("WARNING")
+    _interruptible()
     cfg = resolve(config, sets=set_)
-    figures: dict = {}
-    figures.update(bench_mod.codec())
-    figures.update(bench_mod.sim_step(cfg, steps=2000 if quick else 10000))
-    table = Table(title="daslam bench")
+    with tempfile.TemporaryDirectory(prefix="daslam-bench-") as work:
+        figures = bench_mod.run_all(cfg, quick, work, plots, echo=lambda m: console.print(m))
+    table = Table(title=f"daslam bench{' --quick' if quick else ''} ({figures['machine']})")
     table.add_column("figure")
     table.add_column("value", justify="right")
     for k, v in figures.items():
-        table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
+        if k not in ("machine", "notes"):
+            table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
     Console().print(table)
+    for note in figures["notes"]:
+        console.print(f"note: {note}")
     if json_out:
         json_out.write_text(json.dumps(figures, indent=2))
 
@@ -401,3 +407,30 @@ def _print_table(title: str, values: dict) -> None:
     for k, v in values.items():
         table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
     Console().print(table)
+
+
+@app.command("plot-training")
+def plot_training(run: Annotated[list[str], typer.Argument(help="LABEL=RUN_DIR[@STEPS][,RUN_DIR...]: a run and its "
+                                                                "resumed continuations in order; @STEPS keeps a run's "
+                                                                "episodes up to the checkpoint the next one resumed")],
+                  out: Annotated[Path, typer.Option(help="PNG to write")] = Path("training.png"),
+                  window: Annotated[int, typer.Option(min=1, help="Moving-average window, episodes")] = 50) -> None:
+    """Plot episode reward against episode (the paper's Fig. 3) from training runs' Monitor CSVs."""
+    from daslam.plots import plot_training as plot_fn
+
+    runs: dict[str, list[tuple[Path, int | None]]] = {}
+    for item in run:
+        label, _, dirs = item.partition("=")
+        if not dirs:
+            _fail(f"{item!r}: expected LABEL=RUN_DIR[@STEPS][,RUN_DIR...]")
+        files = []
+        for d in dirs.split(","):
+            folder, _, cut = d.partition("@")
+            if cut and not cut.isdigit():
+                _fail(f"{d!r}: @STEPS must be a whole number of env steps")
+            csv_path = Path(folder) / "monitor.monitor.csv"
+            if not csv_path.is_file():
+                _fail(f"{label}: no Monitor CSV at {csv_path}")
+            files.append((csv_path, int(cut) if cut else None))
+        runs[label] = files
+    console.print(f"wrote {plot_fn(out, runs, window)}")
