@@ -112,11 +112,14 @@ def test_missing_shipped_model_is_a_clear_error(tmp_path, monkeypatch):
         resolve_agent(str(tmp_path / "y.zip"))
 
 
-def test_eval_of_a_missing_shipped_model_exits_non_zero(tmp_path):
-    if (evaluate_mod.models_dir() / "ub.zip").exists():
-        pytest.skip("models/ub.zip is shipped")
-    res = daslam("eval", "--agent", "ub", "--map", "env2", tmp=tmp_path, timeout=60)
-    assert res.returncode == 1 and "ub.zip is missing" in res.stderr.replace("\n", "")
+def test_eval_of_a_missing_shipped_model_exits_non_zero(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from daslam.cli import app
+
+    monkeypatch.setattr(evaluate_mod, "models_dir", lambda: tmp_path)  # a checkout without shipped models
+    res = CliRunner().invoke(app, ["eval", "--agent", "ub", "--map", "env2"])
+    assert res.exit_code == 1 and "ub.zip is missing" in res.output.replace("\n", "")
 
 
 def test_eval_record_writes_every_services_recording(trained, tmp_path):
