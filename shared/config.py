@@ -79,7 +79,7 @@ class SlamConfig(Section):
     # likelihood field / scan-to-local-map tracking
     match_resolution_m: float = Field(0.05, gt=0, description="Cell size of the likelihood fields")
     match_sigma_m: float = Field(0.05, gt=0, description="Gaussian width of the likelihood field")
-    local_map_keyframes: int = Field(20, ge=1, description="Keyframes in the local map every scan is matched to")
+    local_map_keyframes: int = Field(40, ge=1, description="Scans match a submap of the last 1/2 to 1 times this many keyframes")
     local_map_radius_m: float = Field(22.0, gt=0, description="Half size of the local map's field")
     match_window_xy_m: float = Field(0.15, ge=0, description="Correlative search half window around odometry")
     match_window_theta_rad: float = Field(math.radians(6), ge=0)
@@ -90,6 +90,10 @@ class SlamConfig(Section):
     match_sd_floor_theta_rad: float = Field(math.radians(0.3), gt=0)
     match_sd_max_xy_m: float = Field(1.0, gt=0)
     match_sd_max_theta_rad: float = Field(0.5, gt=0)
+    submap_refresh_xy_m: float = Field(0.01, gt=0, description="A submap field is rebuilt when a member moved this "
+                                       "much relative to its anchor keyframe")
+    submap_refresh_theta_rad: float = Field(math.radians(0.25), gt=0, description="... or turned this much")
+    submap_grow_margin_m: float = Field(5.0, ge=0, description="A local submap's field grows with this much to spare")
     # odometry factor noise: sd = floor + per_m * distance + per_rad * |rotation|
     odom_sd_floor_xy_m: float = Field(0.01, gt=0)
     odom_sd_xy_per_m: float = Field(0.05, ge=0)
@@ -107,6 +111,10 @@ class SlamConfig(Section):
     loop_search_radius_m: float = Field(4.0, gt=0, description="Candidates' keyframes lie this near the estimate")
     loop_max_candidates: int = Field(2, ge=0, description="Candidates tried per keyframe (bounded work)")
     loop_every_keyframes: int = Field(1, ge=1, description="Search on every Nth keyframe")
+    loop_cooldown_keyframes: int = Field(2, ge=0, description="No normal loop search for this many keyframes after a "
+                                         "loop closed (wide searches only start later anyway)")
+    loop_submap_stride: int = Field(10, ge=1, description="Candidate submaps are centred on multiples of this (shared)")
+    loop_submap_cache: int = Field(24, ge=1, description="Candidate submap fields kept (least recently used dropped)")
     loop_submap_keyframes: int = Field(25, ge=0, description="Neighbours on each side in a candidate's submap")
     loop_window_xy_m: float = Field(1.5, gt=0)
     loop_window_theta_rad: float = Field(math.radians(20), gt=0)
@@ -140,6 +148,10 @@ class SlamConfig(Section):
     grid_logodds_max: float = Field(3.5, gt=0)
     grid_rerender_delay_scans: int = Field(5, ge=0, description="Re-render this many scans after a loop closure")
     grid_rerender_min_interval_scans: int = Field(50, ge=1, description="... and at most once per this many scans")
+    grid_rerender_shift_m: float = Field(0.02, gt=0, description="Re-render only when a keyframe moved this much "
+                                         "from where the grid drew it")
+    grid_rerender_shift_rad: float = Field(math.radians(0.5), gt=0, description="... or turned this much")
+    grid_rerender_chunk_keyframes: int = Field(5, ge=1, description="A re-render integrates this many keyframes per scan")
     grid_publish_every_frames: int = Field(10, ge=1, description="Publish the grid every N frames")
 
 

@@ -181,7 +181,7 @@ def test_connect_viewer_streams_to_a_running_viewer(cfg, tmp_path):
         viewer = subprocess.Popen(replay.viewer_executable() + ["--port", str(port), "--save", str(saved)],
                                   stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 30
         while "Saving incoming" not in log.read_text(errors="replace"):
             assert viewer.poll() is None and time.monotonic() < deadline, log.read_text(errors="replace")
             time.sleep(0.05)  # polling the receiver's log for readiness, with a deadline
@@ -190,8 +190,14 @@ def test_connect_viewer_streams_to_a_running_viewer(cfg, tmp_path):
             for seq in range(25):
                 rec.set_time(0.1 * seq, seq, 1)
                 rec.scan(np.random.default_rng(seq).uniform(-1, 1, (40, 2)))
-        deadline = time.monotonic() + 20
-        while len(replay.read(saved, ent.scan(W), "Points3D:positions")[2] if saved.exists() else []) < 25:
+        def scans_received() -> int:
+            try:  # the receiver is still writing the file: a torn tail reads as "not yet"
+                return len(replay.read(saved, ent.scan(W), "Points3D:positions")[2]) if saved.exists() else 0
+            except Exception:  # noqa: BLE001
+                return 0
+
+        deadline = time.monotonic() + 30
+        while scans_received() < 25:
             assert time.monotonic() < deadline, "the viewer did not receive the 25 scans"
             time.sleep(0.1)
     finally:

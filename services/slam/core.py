@@ -44,6 +44,26 @@ class SlamEstimate:
     rejected_detail: dict = field(default_factory=dict)
 
 
+@dataclass
+class _Submap:
+    """Likelihood field of some keyframes in the frame of keyframe ``anchor``: a rigid correction of the whole
+    submap leaves it valid; it is rebuilt when a member's pose relative to the anchor moved (``rel``: the relative
+    poses the points were splatted at)."""
+
+    anchor: int
+    members: list[int]
+    rel: np.ndarray  # (len(members), 3)
+    field: LikelihoodField | None
+
+
+def _to_world(res: MatchResult, anchor: se2.Pose) -> MatchResult:
+    """A match made in the frame of the pose ``anchor``, expressed in world axes."""
+    rot = lambda m: se2.rotate_cov(m, anchor[2])  # noqa: E731
+    return MatchResult(pose=se2.compose(anchor, res.pose), score=res.score, search_score=res.search_score,
+                       cov=rot(res.cov), hessian=rot(res.hessian), n_points=res.n_points,
+                       refine_shift_m=res.refine_shift_m)  # fmt: skip
+
+
 REJECT_KINDS = ("beam_count", "bad_odometry", "bad_stamp", "out_of_order", "odom_jump", "invalid_beams", "few_points")
 
 
@@ -82,6 +102,7 @@ class Slam:
         self._kf_pts: list[np.ndarray] = []  # hits, sensor frame (float32)
         self._kf_free: list[np.ndarray] = []  # free end points of no-return beams, sensor frame
         self._kf_xyt = np.zeros((256, 3))  # current estimates
+        self._kf_drawn = np.zeros((256, 3))  # the poses the live grid integrated them at
         self._kf_odom: list[se2.Pose] = []  # odometry chain at each keyframe
         self._scan_stamps: list[float] = []
         self._scan_kf: list[int] = []
@@ -100,7 +121,12 @@ class Slam:
         self._rel_path = [0.0, 0.0]  # distance and rotation travelled since the last keyframe
         self._kf_cov_body = np.diag([c.prior_sd_xy_m**2, c.prior_sd_xy_m**2, c.prior_sd_theta_rad**2])
         self.cov = se2.rotate_cov(self._kf_cov_body, self.start_pose[2])
-        self._field: LikelihoodField | None = None
+        self._local: list[_Submap] = []  # local submaps, oldest first; scans match the oldest
+        self._loop_cache: dict[int, _Submap] = {}  # candidate submaps by anchor, least recently used first
+        self.submap_builds = 0  # fields built from scratch (local rebuilds and loop submaps), for profiling
+        self.loop_searches = 0
+        self._shadow: OccupancyGrid | None = None  # grid being re-rendered in chunks
+        self._shadow_next = 0
         self._rerender_at: int | None = None
         self._last_rerender = -(10**9)
         self._graph_status = ""
@@ -176,9 +202,13 @@ class Slam:
         if mpts.shape[0] < c.min_points:
             self.rejected["few_points"] += 1
             issues.append(f"only {mpts.shape[0]} hits: odometry only")
-        elif self._field is not None:
+        elif self._local:
+            sm = self._local[0]
+            apose = self._pose(sm.anchor)
+            fld = self._local_field(sm)
+            prior = se2.between(apose, predicted)
             res = match(
-                self._field, mpts, predicted, c.match_window_xy_m, c.match_window_theta_rad, c.match_step_theta_rad,
+                fld, mpts, prior, c.match_window_xy_m, c.match_window_theta_rad, c.match_step_theta_rad,
                 max_levels=1, cov_scale=c.match_cov_scale, sd_floor_xy_m=c.match_sd_floor_xy_m,
                 sd_floor_theta_rad=c.match_sd_floor_theta_rad, sd_max_xy_m=c.match_sd_max_xy_m,
                 sd_max_theta_rad=c.match_sd_max_theta_rad,
@@ -186,7 +216,7 @@ class Slam:
             recover = c.match_recovery_window_xy_m > 0 or c.match_recovery_window_theta_rad > 0
             if res.score < c.match_min_score and recover:
                 res2 = match(
-                    self._field, mpts, predicted, c.match_recovery_window_xy_m, c.match_recovery_window_theta_rad,
+                    fld, mpts, prior, c.match_recovery_window_xy_m, c.match_recovery_window_theta_rad,
                     c.match_step_theta_rad, max_levels=3, cov_scale=c.match_cov_scale,
                     sd_floor_xy_m=c.match_sd_floor_xy_m,
                     sd_floor_theta_rad=c.match_sd_floor_theta_rad, sd_max_xy_m=c.match_sd_max_xy_m,
@@ -196,6 +226,7 @@ class Slam:
                     issues.append(f"scan match recovered by a wide search ({res.score:.2f} -> {res2.score:.2f})")
                     res = res2
             if res.score >= c.match_min_score:
+                res = _to_world(res, apose)
                 pose = res.pose
             else:
                 issues.append(f"scan match weak ({res.score:.2f}): odometry only")
@@ -218,6 +249,10 @@ class Slam:
         self._deferred()
         return self._estimate(stamp_s, "; ".join(issues) or "ok", is_kf, loop_closed,
                               res.score if res is not None else math.nan)  # fmt: skip
+
+    def _pose(self, i: int) -> se2.Pose:
+        p = self._kf_xyt[i]
+        return (float(p[0]), float(p[1]), float(p[2]))
 
     def _match_points(self, pts: np.ndarray) -> np.ndarray:
         lim = self.cfg.local_map_radius_m - 2.0
@@ -268,6 +303,7 @@ class Slam:
         k = self.n_kf
         if k >= self._kf_xyt.shape[0]:
             self._kf_xyt = np.vstack((self._kf_xyt, np.zeros_like(self._kf_xyt)))
+            self._kf_drawn = np.vstack((self._kf_drawn, np.zeros_like(self._kf_drawn)))
         self._kf_xyt[k] = pose
         self._kf_pts.append(np.asarray(pts, dtype=np.float32))
         self._kf_free.append(np.asarray(frees, dtype=np.float32))
@@ -283,8 +319,8 @@ class Slam:
         self.graph.add_prior(k, self.start_pose, prior)
         self._graph_status = self.graph.update()
         self._after_graph_update(k, full=False)
-        self._rebuild_field()
-        self.grid.integrate(self.pose, self._kf_pts[k], self._kf_free[k])
+        self._update_local_map(k)
+        self._draw(k)
 
     def _add_keyframe(self, pose, rel, res: MatchResult | None, pts, frees, stamp) -> bool:
         c = self.cfg
@@ -300,7 +336,8 @@ class Slam:
             self.graph.add_between("match", prev, k, rel, se2.rotate_cov(res.cov, -pose[2]))
         status = self.graph.update()
         loop_closed = False
-        if self.cfg.loop_max_candidates > 0 and k % c.loop_every_keyframes == 0:
+        cooling = self.loop_closures > 0 and k - self._last_loop_kf < c.loop_cooldown_keyframes
+        if self.cfg.loop_max_candidates > 0 and k % c.loop_every_keyframes == 0 and not cooling:
             self._kf_xyt[k] = self.graph.estimate(k)
             loop_closed = self._search_loops(k)
             if loop_closed:
@@ -308,13 +345,12 @@ class Slam:
                 status = "; ".join(x for x in (status, s2) if x)
         self._graph_status = status
         self._after_graph_update(k, full=loop_closed or bool(status) or k % 100 == 0)
-        if loop_closed:
+        if loop_closed and self._grid_moved():
             if self._rerender_at is None:
                 self._rerender_at = max(self.scans + c.grid_rerender_delay_scans,
                                         self._last_rerender + c.grid_rerender_min_interval_scans)  # fmt: skip
-        self._rebuild_field()
-        if self._rerender_at is None:
-            self.grid.integrate(self.pose, self._kf_pts[k], self._kf_free[k])
+        self._update_local_map(k)
+        self._draw(k)  # a re-render in progress reaches it too
         return loop_closed
 
     def _after_graph_update(self, k: int, full: bool) -> None:
@@ -340,15 +376,97 @@ class Slam:
         p = self._kf_xyt[i]
         return se2.transform_points((p[0], p[1], p[2]), self._kf_pts[i])
 
-    def _rebuild_field(self) -> None:
+    # --- submaps (local tracking map and loop candidates) ----------------------------------------------------
+    def _rel_poses(self, anchor: int, idx) -> np.ndarray:
+        """Poses of keyframes ``idx`` in the frame of keyframe ``anchor`` (vectorised)."""
+        a = self._kf_xyt[anchor]
+        p = self._kf_xyt[np.asarray(idx, dtype=np.int64)]
+        c, s = math.cos(a[2]), math.sin(a[2])
+        dx, dy = p[:, 0] - a[0], p[:, 1] - a[1]
+        return np.column_stack((c * dx + s * dy, -s * dx + c * dy, se2.wrap(p[:, 2] - a[2])))
+
+    def _submap_valid(self, sm: _Submap) -> bool:
         c = self.cfg
-        k = self.n_kf - 1
-        lo = max(0, k - c.local_map_keyframes + 1)
-        pts = np.vstack([self._world_points(i) for i in range(lo, k + 1)])
-        r = c.local_map_radius_m
-        x, y = self.pose[0], self.pose[1]
-        self._field = LikelihoodField.from_points(pts, (x - r, y - r, x + r, y + r), c.match_resolution_m,
-                                                  c.match_sigma_m, pad_m=c.match_window_xy_m + 0.5)  # fmt: skip
+        if sm.field is None or not sm.members:
+            return False
+        d = self._rel_poses(sm.anchor, sm.members) - sm.rel
+        return bool(np.all(np.hypot(d[:, 0], d[:, 1]) <= c.submap_refresh_xy_m)
+                    and np.all(np.abs(se2.wrap(d[:, 2])) <= c.submap_refresh_theta_rad))  # fmt: skip
+
+    def _submap_build(self, sm: _Submap, pad_m: float) -> None:
+        """(Re)build the field from the members at their current poses relative to the anchor."""
+        c = self.cfg
+        sm.rel = self._rel_poses(sm.anchor, sm.members)
+        pts = np.vstack([np.zeros((0, 2))] + [se2.transform_points(tuple(r), self._kf_pts[i])
+                                              for r, i in zip(sm.rel, sm.members)])  # fmt: skip
+        big = 1e6 if pts.shape[0] else 1.0
+        sm.field = LikelihoodField.from_points(pts, (-big, -big, big, big), c.match_resolution_m, c.match_sigma_m,
+                                               pad_m=pad_m)  # fmt: skip
+        self.submap_builds += 1
+
+    def _local_pad(self) -> float:
+        c = self.cfg
+        return max(c.match_window_xy_m, c.match_recovery_window_xy_m) + 0.5
+
+    def _submap_add(self, sm: _Submap, i: int) -> None:
+        """Splat keyframe ``i`` into the submap (growing its field when the points reach past it)."""
+        c = self.cfg
+        rel = self._rel_poses(sm.anchor, [i])
+        pts = se2.transform_points(tuple(rel[0]), self._kf_pts[i])
+        sm.members.append(i)
+        sm.rel = np.vstack((sm.rel, rel))
+        if pts.shape[0] == 0:
+            return
+        reach = self._local_pad() + 3.0 * c.match_sigma_m + c.match_resolution_m
+        box = (float(pts[:, 0].min()) - reach, float(pts[:, 1].min()) - reach,
+               float(pts[:, 0].max()) + reach, float(pts[:, 1].max()) + reach)  # fmt: skip
+        if sm.field is None:
+            sm.field = LikelihoodField.empty(box, c.match_resolution_m)
+        elif not sm.field.covers(box):
+            m = c.submap_grow_margin_m
+            sm.field = sm.field.grown((box[0] - m, box[1] - m, box[2] + m, box[3] + m))
+        sm.field.add_points(pts, c.match_sigma_m)
+
+    def _local_field(self, sm: _Submap) -> LikelihoodField:
+        if sm.field is None:
+            self._submap_build(sm, self._local_pad())
+        return sm.field
+
+    def _update_local_map(self, k: int) -> None:
+        """Local map for tracking: a new submap starts every ``local_map_keyframes / 2`` keyframes and takes every
+        keyframe until it is ``local_map_keyframes`` old; scans match the oldest live one, which thus holds between
+        half and all of the last ``local_map_keyframes`` keyframes. Adding a keyframe splats only its points; a
+        submap is rebuilt only when its members moved relative to its anchor (after a loop closure, say)."""
+        c = self.cfg
+        w = c.local_map_keyframes
+        step = max(w // 2, 1)
+        for sm in self._local:
+            if sm.field is not None and not self._submap_valid(sm):
+                self._submap_build(sm, self._local_pad())
+            self._submap_add(sm, k)
+        if k % step == 0 or not self._local:
+            sm = _Submap(k, [], np.zeros((0, 3)), None)
+            self._submap_add(sm, k)
+            self._local.append(sm)
+        self._local = [sm for sm in self._local if sm.anchor > k - w] or self._local[-1:]
+
+    def _loop_submap(self, j: int, limit: int) -> _Submap:
+        """Submap of candidate ``j``: the keyframes within ``loop_submap_keyframes`` of an anchor near ``j`` (``j``
+        rounded to ``loop_submap_stride``, so that neighbouring candidates share it), below ``limit``. Cached by
+        anchor, least recently used evicted, rebuilt when its poses moved relative to the anchor."""
+        c = self.cfg
+        stride = max(c.loop_submap_stride, 1)
+        a = min(int(round(j / stride)) * stride, limit - 1)
+        lo, hi = max(0, a - c.loop_submap_keyframes), min(limit, a + c.loop_submap_keyframes + 1)
+        sm = self._loop_cache.pop(a, None)
+        members = list(range(lo, hi))
+        if sm is None or sm.members != members or not self._submap_valid(sm):
+            sm = _Submap(a, members, np.zeros((0, 3)), None)
+            self._submap_build(sm, c.loop_window_xy_m + 0.5)
+        self._loop_cache[a] = sm  # most recently used last
+        while len(self._loop_cache) > c.loop_submap_cache:
+            self._loop_cache.pop(next(iter(self._loop_cache)))
+        return sm
 
     # --- loop closure --------------------------------------------------------------------------------------
     def _loop_candidates(self, k: int, radius: float, max_n: int) -> list[int]:
@@ -388,45 +506,79 @@ class Slam:
         mpts = self._match_points(self._kf_pts[k].astype(np.float64))
         if mpts.shape[0] < c.loop_min_points:
             return False
-        cur = tuple(map(float, self._kf_xyt[k]))
-        r = c.local_map_radius_m
+        cur = self._pose(k)
         closed = False
         limit = k - c.loop_min_keyframe_gap // 2
+        self.loop_searches += 1
         for j in cands:
-            lo, hi = max(0, j - c.loop_submap_keyframes), min(limit, j + c.loop_submap_keyframes + 1)
-            pts = np.vstack([self._world_points(i) for i in range(lo, hi)])
-            fld = LikelihoodField.from_points(pts, (cur[0] - r, cur[1] - r, cur[0] + r, cur[1] + r),
-                                              c.match_resolution_m, c.match_sigma_m, pad_m=win + 0.5)  # fmt: skip
+            sm = self._loop_submap(j, limit)
+            a = sm.anchor
             res = match(
-                fld, mpts, cur, win, wth, c.loop_step_theta_rad, max_levels=c.loop_max_levels, min_score=min_score,
-                cov_scale=c.match_cov_scale, sd_floor_xy_m=c.loop_sd_floor_xy_m,
-                sd_floor_theta_rad=c.loop_sd_floor_theta_rad, sd_max_xy_m=c.match_sd_max_xy_m,
-                sd_max_theta_rad=c.match_sd_max_theta_rad,
+                sm.field, mpts, se2.between(self._pose(a), cur), win, wth, c.loop_step_theta_rad,
+                max_levels=c.loop_max_levels, min_score=min_score, cov_scale=c.match_cov_scale,
+                sd_floor_xy_m=c.loop_sd_floor_xy_m, sd_floor_theta_rad=c.loop_sd_floor_theta_rad,
+                sd_max_xy_m=c.match_sd_max_xy_m, sd_max_theta_rad=c.match_sd_max_theta_rad,
             )  # fmt: skip
             if res.search_score < 0 or res.score < min_score or res.refine_shift_m > 2 * c.match_resolution_m:
                 continue
-            pj = tuple(map(float, self._kf_xyt[j]))
-            z = se2.between(pj, res.pose)
+            # matched in the anchor's frame: res.pose is the measurement of k relative to the anchor
             cov = se2.rotate_cov(res.cov, -res.pose[2])
-            if self.graph.add_between("loop", j, k, z, cov, robust_k=c.loop_cauchy_k):
+            if self.graph.add_between("loop", a, k, res.pose, cov, robust_k=c.loop_cauchy_k):
                 self.loop_closures += 1
-                self.loops.append((j, k))
+                self.loops.append((a, k))
                 self._last_loop_kf = k
                 closed = True
         return closed
 
     # --- deferred work -------------------------------------------------------------------------------------
+    def _draw(self, k: int) -> None:
+        self.grid.integrate(self.pose, self._kf_pts[k], self._kf_free[k])
+        self._kf_drawn[k] = self.pose
+
+    def _grid_moved(self) -> bool:
+        """Whether some keyframe's estimate moved from where the live grid drew it by ``grid_rerender_shift_m`` or
+        ``grid_rerender_shift_rad`` (smaller corrections are not worth a re-render)."""
+        c = self.cfg
+        n = self.n_kf
+        d = self._kf_xyt[:n] - self._kf_drawn[:n]
+        return bool(np.any(d[:, 0] ** 2 + d[:, 1] ** 2 > c.grid_rerender_shift_m**2)
+                    or np.any(np.abs(se2.wrap(d[:, 2])) > c.grid_rerender_shift_rad))  # fmt: skip
+
     def _deferred(self) -> None:
-        if self._rerender_at is not None and self.scans >= self._rerender_at:
-            self.rerender()
+        """Grid re-render after loop closures, spread over frames: a blank grid integrates
+        ``grid_rerender_chunk_keyframes`` keyframes per scan at their current estimates and replaces the live grid
+        once it has caught up with the newest keyframe (scheduled by scan count, so lock-step runs reproduce)."""
+        if self._shadow is None and self._rerender_at is not None and self.scans >= self._rerender_at:
+            self._shadow = self.grid.blank_copy()
+            self._shadow_next = 0
+            self._shadow_drawn = self._kf_drawn.copy()
+            self._rerender_at = None
+            self._last_rerender = self.scans
+        if self._shadow is not None:
+            end = min(self._shadow_next + self.cfg.grid_rerender_chunk_keyframes, self.n_kf)
+            for i in range(self._shadow_next, end):
+                p = self._kf_xyt[i]
+                self._shadow.integrate((p[0], p[1], p[2]), self._kf_pts[i], self._kf_free[i])
+            if self._shadow_drawn.shape[0] < end:
+                self._shadow_drawn = np.vstack((self._shadow_drawn, np.zeros_like(self._shadow_drawn)))
+            self._shadow_drawn[self._shadow_next : end] = self._kf_xyt[self._shadow_next : end]
+            self._shadow_next = end
+            if end >= self.n_kf:
+                n = self._shadow_drawn.shape[0]
+                self._kf_drawn[:n] = self._shadow_drawn[:n]
+                self.grid, self._shadow = self._shadow, None
+                if self._rerender_at is not None and not self._grid_moved():
+                    self._rerender_at = None  # the finished render already drew the poses that triggered it
 
     def rerender(self) -> None:
-        """Rebuild the occupancy grid from all keyframes at their current estimates."""
+        """Rebuild the occupancy grid from all keyframes at their current estimates, now."""
         self.grid.clear()
         for i in range(self.n_kf):
             p = self._kf_xyt[i]
             self.grid.integrate((p[0], p[1], p[2]), self._kf_pts[i], self._kf_free[i])
+        self._kf_drawn[: self.n_kf] = self._kf_xyt[: self.n_kf]
         self._rerender_at = None
+        self._shadow = None
         self._last_rerender = self.scans
 
     def finalize(self) -> None:

@@ -140,6 +140,17 @@ class OccupancyGrid:
         self.stamp[:] = 0
         self._scan_id = 0
 
+    def blank_copy(self) -> "OccupancyGrid":
+        """An empty grid with this one's placement and settings (a growing one keeps growing)."""
+        g = OccupancyGrid.__new__(OccupancyGrid)
+        g.fixed, g.margin_m = self.fixed, self.margin_m
+        g.l_hit, g.l_miss, g.l_min, g.l_max = self.l_hit, self.l_miss, self.l_min, self.l_max
+        g.res, g.ox, g.oy = self.res, self.ox, self.oy
+        h, w = self.logodds.shape
+        g._alloc(w, h)
+        g._scan_id = 0
+        return g
+
     def ensure(self, xmin: float, ymin: float, xmax: float, ymax: float) -> bool:
         """Grow (unless fixed) so that the box plus a small border fits; returns whether it re-allocated."""
         if self.fixed:

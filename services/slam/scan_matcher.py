@@ -28,9 +28,13 @@ from daslam.slam import se2
 # --- numba kernels -------------------------------------------------------------------------------------------
 @numba.njit(cache=True, nogil=True)
 def _splat(field, ox, oy, res, pts, sigma):
+    """Max-splat ``exp(-d^2 / 2 sigma^2)`` of every point into ``field``. The Gaussian is separable, so each point
+    costs 2 (2 rad + 1) exponentials instead of (2 rad + 1)^2."""
     h, w = field.shape
     rad = int(math.ceil(3.0 * sigma / res))
     inv2s2 = 1.0 / (2.0 * sigma * sigma)
+    ex = np.empty(2 * rad + 1)
+    ey = np.empty(2 * rad + 1)
     for n in range(pts.shape[0]):
         px = pts[n, 0]
         py = pts[n, 1]
@@ -38,11 +42,20 @@ def _splat(field, ox, oy, res, pts, sigma):
         cv = int(math.floor((py - oy) / res))
         if cu < -rad or cv < -rad or cu >= w + rad or cv >= h + rad:
             continue
-        for r in range(max(cv - rad, 0), min(cv + rad + 1, h)):
+        r0 = max(cv - rad, 0)
+        r1 = min(cv + rad + 1, h)
+        c0 = max(cu - rad, 0)
+        c1 = min(cu + rad + 1, w)
+        for r in range(r0, r1):
             dy = oy + (r + 0.5) * res - py
-            for c in range(max(cu - rad, 0), min(cu + rad + 1, w)):
-                dx = ox + (c + 0.5) * res - px
-                val = math.exp(-(dx * dx + dy * dy) * inv2s2)
+            ey[r - r0] = math.exp(-dy * dy * inv2s2)
+        for c in range(c0, c1):
+            dx = ox + (c + 0.5) * res - px
+            ex[c - c0] = math.exp(-dx * dx * inv2s2)
+        for r in range(r0, r1):
+            vy = ey[r - r0]
+            for c in range(c0, c1):
+                val = vy * ex[c - c0]
                 if val > field[r, c]:
                     field[r, c] = val
 
@@ -67,6 +80,38 @@ def _pool_levels(field, levels):
                         m = P[lv - 1, r + s, c + s]
                 P[lv, r, c] = m
     return P
+
+
+@numba.njit(cache=True, nogil=True)
+def _pool_points(P, levels, data, ox, oy, res, pts, rad):
+    """Update the pyramid ``P`` (see :func:`_pool_levels`) after ``pts`` were splatted into ``data`` with reach
+    ``rad`` cells: level 0 changed within ``rad`` cells of each point; level l cell (r, c) covers rows and columns
+    r..r+2^l-1, so its dirty patch reaches 2^l - 1 cells further down and left. Work is per point, not per box."""
+    h = P.shape[1]
+    w = P.shape[2]
+    for n in range(pts.shape[0]):
+        cu = int(math.floor((pts[n, 0] - ox) / res))
+        cv = int(math.floor((pts[n, 1] - oy) / res))
+        for r in range(max(cv - rad, 0), min(cv + rad + 1, h)):
+            for c in range(max(cu - rad, 0), min(cu + rad + 1, w)):
+                P[0, r, c] = data[r, c]
+    for lv in range(1, levels + 1):
+        s = 1 << (lv - 1)
+        ext = (1 << lv) - 1
+        for n in range(pts.shape[0]):
+            cu = int(math.floor((pts[n, 0] - ox) / res))
+            cv = int(math.floor((pts[n, 1] - oy) / res))
+            for r in range(max(cv - rad - ext, 0), min(cv + rad + 1, h)):
+                for c in range(max(cu - rad - ext, 0), min(cu + rad + 1, w)):
+                    m = P[lv - 1, r, c]
+                    if c + s < w and P[lv - 1, r, c + s] > m:
+                        m = P[lv - 1, r, c + s]
+                    if r + s < h:
+                        if P[lv - 1, r + s, c] > m:
+                            m = P[lv - 1, r + s, c]
+                        if c + s < w and P[lv - 1, r + s, c + s] > m:
+                            m = P[lv - 1, r + s, c + s]
+                    P[lv, r, c] = m
 
 
 @numba.njit(cache=True, nogil=True)
@@ -309,6 +354,51 @@ class LikelihoodField:
         if points.shape[0]:
             _splat(data, ox, oy, resolution_m, np.ascontiguousarray(points, dtype=np.float64), sigma_m)
         return cls(data, ox, oy, resolution_m, {})
+
+    @classmethod
+    def empty(cls, box: tuple[float, float, float, float], resolution_m: float) -> "LikelihoodField":
+        """An all-zero field covering ``box`` (cell-aligned), to be filled by :meth:`add_points`."""
+        xmin, ymin, xmax, ymax = box
+        ox = math.floor(xmin / resolution_m) * resolution_m
+        oy = math.floor(ymin / resolution_m) * resolution_m
+        w = max(int(math.ceil((xmax - ox) / resolution_m)), 2)
+        h = max(int(math.ceil((ymax - oy) / resolution_m)), 2)
+        return cls(np.zeros((h, w), dtype=np.float32), ox, oy, resolution_m, {})
+
+    def covers(self, box: tuple[float, float, float, float]) -> bool:
+        h, w = self.data.shape
+        return (box[0] >= self.origin_x and box[1] >= self.origin_y
+                and box[2] <= self.origin_x + w * self.resolution and box[3] <= self.origin_y + h * self.resolution)  # fmt: skip
+
+    def grown(self, box: tuple[float, float, float, float]) -> "LikelihoodField":
+        """A copy covering this field and ``box`` (cells stay aligned; a cached pyramid is carried over)."""
+        h, w = self.data.shape
+        res = self.resolution
+        x1, y1 = self.origin_x + w * res, self.origin_y + h * res
+        out = LikelihoodField.empty((min(box[0], self.origin_x), min(box[1], self.origin_y),
+                                     max(box[2], x1), max(box[3], y1)), res)  # fmt: skip
+        c0 = int(round((self.origin_x - out.origin_x) / res))
+        r0 = int(round((self.origin_y - out.origin_y) / res))
+        out.data[r0 : r0 + h, c0 : c0 + w] = self.data
+        for lv, arr in (self._pooled or {}).items():
+            # exact when the old border holds zeros at least 2^lv cells deep (callers pad their points by more)
+            big = np.zeros((lv + 1,) + out.data.shape, dtype=np.float32)
+            big[:, r0 : r0 + h, c0 : c0 + w] = arr
+            out._pooled = {lv: big}
+        return out
+
+    def add_points(self, points: np.ndarray, sigma_m: float) -> None:
+        """Max-splat more points (which must lie inside the field, see :meth:`covers`) and update the cached
+        pyramid over the touched cells only."""
+        if points.shape[0] == 0:
+            return
+        res = self.resolution
+        _splat(self.data, self.origin_x, self.origin_y, res, np.ascontiguousarray(points, dtype=np.float64), sigma_m)
+        if self._pooled:
+            rad = int(math.ceil(3.0 * sigma_m / res)) + 1
+            p = np.ascontiguousarray(points, dtype=np.float64)
+            for lv, arr in self._pooled.items():
+                _pool_points(arr, lv, self.data, self.origin_x, self.origin_y, res, p, rad)
 
     def pooled(self, levels: int) -> np.ndarray:
         """Max-pooled pyramid ``(levels + 1, H, W)`` (cached; a deeper cached one serves too)."""
