@@ -101,7 +101,7 @@ train:
   reward: mc
   map: env1
   total_timesteps: 2000000
-  worlds: 1
+  worlds: 2
   seed: 0
   checkpoint_every_steps: 50000
   ppo: {}
