@@ -207,7 +207,8 @@ def slam_eval(bag: Annotated[Path, typer.Argument(help="ROS 1 bag with /scan and
     table.add_column("metric")
     table.add_column("value", justify="right")
     for k, v in result.items():
-        table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
+        if not isinstance(v, (dict, list)):  # the resolved config and per-relation detail are in --json
+            table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
     Console().print(table)
 
 

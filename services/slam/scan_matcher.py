@@ -70,16 +70,22 @@ def _pool_levels(field, levels):
         s = 1 << (lv - 1)
         for r in range(h):
             for c in range(w):
-                m = P[lv - 1, r, c]
-                if c + s < w and P[lv - 1, r, c + s] > m:
-                    m = P[lv - 1, r, c + s]
-                if r + s < h:
-                    if P[lv - 1, r + s, c] > m:
-                        m = P[lv - 1, r + s, c]
-                    if c + s < w and P[lv - 1, r + s, c + s] > m:
-                        m = P[lv - 1, r + s, c + s]
-                P[lv, r, c] = m
+                _pool_cell(P, lv, r, c, s, h, w)
     return P
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _pool_cell(P, lv, r, c, s, h, w):
+    """P[lv][r, c] = the max of the four level lv-1 cells (r|r+s, c|c+s) that exist."""
+    m = P[lv - 1, r, c]
+    if c + s < w and P[lv - 1, r, c + s] > m:
+        m = P[lv - 1, r, c + s]
+    if r + s < h:
+        if P[lv - 1, r + s, c] > m:
+            m = P[lv - 1, r + s, c]
+        if c + s < w and P[lv - 1, r + s, c + s] > m:
+            m = P[lv - 1, r + s, c + s]
+    P[lv, r, c] = m
 
 
 @numba.njit(cache=True, nogil=True)
@@ -103,15 +109,7 @@ def _pool_points(P, levels, data, ox, oy, res, pts, rad):
             cv = int(math.floor((pts[n, 1] - oy) / res))
             for r in range(max(cv - rad - ext, 0), min(cv + rad + 1, h)):
                 for c in range(max(cu - rad - ext, 0), min(cu + rad + 1, w)):
-                    m = P[lv - 1, r, c]
-                    if c + s < w and P[lv - 1, r, c + s] > m:
-                        m = P[lv - 1, r, c + s]
-                    if r + s < h:
-                        if P[lv - 1, r + s, c] > m:
-                            m = P[lv - 1, r + s, c]
-                        if c + s < w and P[lv - 1, r + s, c + s] > m:
-                            m = P[lv - 1, r + s, c + s]
-                    P[lv, r, c] = m
+                    _pool_cell(P, lv, r, c, s, h, w)
 
 
 @numba.njit(cache=True, nogil=True)
