@@ -12,9 +12,6 @@ shares one session per process, :mod:`daslam.agent.vec_env`).
 from __future__ import annotations
 
 import math
-import queue
-import time
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -29,7 +26,7 @@ from daslam.shared import messages as msg
 from daslam.shared.config import DaslamConfig
 from daslam.shared.transport import ServiceUnavailable, open_session, wait_queryable
 
-from .world_client import StepOutcome, WorldClient
+from .world_client import WorldClient
 
 ENV_ID = "daslam/ActiveSlam-v0"
 
@@ -89,38 +86,6 @@ class WatchedWorldClient(WorldClient):
         self._declared.append(session.liveliness().declare_subscriber(keys.alive_any(world), on_token))
         if self._grid_querier is not None:
             self._declared.append(self._grid_querier)
-
-    def gather(self) -> StepOutcome:
-        want: dict[str, Any] = {"frame": None, "truth": None, **({"state": None} if self.with_slam else {})}
-        kinds = {"frame": msg.Frame, "truth": msg.Truth, "state": msg.SlamState}
-        who = {"frame": "sim", "truth": "sim", "state": "slam"}
-        deadline = time.monotonic() + self.timeout_s
-        while any(v is None for v in want.values()):
-            left = deadline - time.monotonic()
-            try:
-                kind, data = self._q.get(timeout=left) if left > 0 else self._q.get_nowait()
-            except queue.Empty:
-                missing = [k for k, v in want.items() if v is None]
-                raise ServiceUnavailable(
-                    f"world {self.world}: no {' or '.join(missing)} for episode {self.episode} seq {self.seq} "
-                    f"within {self.timeout_s:.1f} s; is the {who[missing[0]]} service of world {self.world} alive?"
-                ) from None
-            if kind == "lost":
-                service = data.decode()
-                if service == keys.SLAM and not self.with_slam:
-                    continue
-                raise ServiceUnavailable(
-                    f"world {self.world}: the {service} service died during episode {self.episode} (step {self.seq}): "
-                    f"its liveliness token {keys.alive(self.world, service)} vanished; reset the env once it is back"
-                )
-            try:
-                m = msg.decode(data, kinds[kind])
-            except msg.MessageDecodeError:
-                self.rejected = getattr(self, "rejected", 0) + 1  # garbage on our keys: count it, keep waiting
-                continue
-            if m.episode == self.episode and m.seq == self.seq:
-                want[kind] = m
-        return StepOutcome(want["frame"], want["truth"], want.get("state"))
 
     def query_grid(self) -> msg.Grid:
         """The SLAM's current occupancy grid (``slam/grid_now``), within the deadline."""

@@ -108,8 +108,16 @@ class WorldClient:
                 who = {"frame": "sim", "truth": "sim", "state": "slam"}
                 raise ServiceUnavailable(
                     f"world {self.world}: no {' or '.join(missing)} for episode {self.episode} seq {self.seq} "
-                    f"within {self.timeout_s:.1f} s; is the {who[missing[0]]} service alive?"
+                    f"within {self.timeout_s:.1f} s; is the {who[missing[0]]} service of world {self.world} alive?"
                 ) from None
+            if kind == "lost":  # a watched liveliness token vanished (see WatchedWorldClient)
+                service = data.decode()
+                if service == keys.SLAM and not self.with_slam:
+                    continue
+                raise ServiceUnavailable(
+                    f"world {self.world}: the {service} service died during episode {self.episode} (step {self.seq}): "
+                    f"its liveliness token {keys.alive(self.world, service)} vanished; reset the env once it is back"
+                )
             try:
                 m = msg.decode(data, kinds[kind])
             except msg.MessageDecodeError:
