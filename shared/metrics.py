@@ -1,7 +1,8 @@
 """Metrics shared by the SLAM, training, evaluation and tests.
 
 * uncertainty of a pose covariance: :func:`d_optimality`, :func:`pose_entropy`;
-* map completeness: :func:`completeness` (against the observable cells), :func:`completeness_literal` (all cells);
+* map completeness: :class:`CompletenessMeter` (against the observable cells, tolerant of the wall face by one
+  cell), :func:`completeness` (cell by cell), :func:`completeness_literal` (all cells);
 * trajectory accuracy: :func:`relation_errors` (Kümmerle et al. 2009) and :func:`ate` (absolute trajectory error).
 """
 
@@ -44,13 +45,54 @@ def known_mask(cells: np.ndarray) -> np.ndarray:
 
 
 def completeness(known: np.ndarray, observable: np.ndarray) -> float:
-    """Share of the observable cells that are known (0 when nothing is observable)."""
+    """Share of the observable cells that are known (0 when nothing is observable), cell by cell."""
     known = np.asarray(known, dtype=bool)
     observable = np.asarray(observable, dtype=bool)
     if known.shape != observable.shape:
         raise ValueError(f"known mask {known.shape} and observable mask {observable.shape} differ in shape")
     n = int(observable.sum())
     return float((known & observable).sum()) / n if n else 0.0
+
+
+class CompletenessMeter:
+    """Completeness against an observable mask, tolerant of the wall face by one cell.
+
+    A LiDAR sees a wall's *face*, the edge between the last free cell and the wall cell. A beam end point that lands,
+    by 1 cm of range noise or a few cm of pose drift, on the free side of that edge leaves the wall cell untouched,
+    however long the robot looks: measured on env1, cell-by-cell completeness stalls at 96-97% after 1500 s of
+    exploration for that reason alone. So a *surface* cell (an observable cell with an unobservable 8-neighbour or
+    the grid edge beside it: the wall faces) also counts as mapped when any cell of its 3x3 neighbourhood is known.
+    Every other observable cell must itself be known. Precomputes the neighbour indices once per mask, so a call
+    costs a gather over the surface cells only.
+    """
+
+    def __init__(self, observable: np.ndarray):
+        self.observable = np.asarray(observable, dtype=bool)
+        h, w = self.observable.shape
+        padded = np.pad(self.observable, 1, constant_values=False)
+        unobservable_near = np.zeros_like(self.observable)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                unobservable_near |= ~padded[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
+        self.surface = self.observable & unobservable_near
+        rows, cols = np.nonzero(self.surface)
+        offsets = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)])
+        nr = np.clip(rows[:, None] + offsets[None, :, 0], 0, h - 1)
+        nc = np.clip(cols[:, None] + offsets[None, :, 1], 0, w - 1)
+        self._surface_flat = rows * w + cols
+        self._neighbours_flat = nr * w + nc
+        self._interior = self.observable & ~self.surface
+        self._n = int(self.observable.sum())
+
+    def __call__(self, known: np.ndarray) -> float:
+        known = np.asarray(known, dtype=bool)
+        if known.shape != self.observable.shape:
+            raise ValueError(f"known mask {known.shape} and observable mask {self.observable.shape} differ in shape")
+        if not self._n:
+            return 0.0
+        flat = known.ravel()
+        mapped = int((known & self._interior).sum()) + int(flat[self._neighbours_flat].any(axis=1).sum())
+        return mapped / self._n
 
 
 def completeness_literal(known: np.ndarray) -> float:

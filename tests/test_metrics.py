@@ -30,6 +30,25 @@ def test_completeness_hand_grid():
         metrics.completeness(known, observable[:, :2])
 
 
+def test_completeness_meter_tolerates_the_wall_face_only():
+    # a 6x6 room: the outer ring is wall (surface), the 4x4 inside free; beyond the grid edge is unobservable
+    observable = np.ones((6, 6), dtype=bool)
+    meter = metrics.CompletenessMeter(observable)
+    assert meter.surface.sum() == 20 and not meter.surface[1:5, 1:5].any()
+    known = np.zeros((6, 6), dtype=bool)
+    known[1:5, 1:5] = True  # every free cell seen, no wall cell touched: the faces count by their free neighbour
+    assert meter(known) == pytest.approx(1.0)
+    assert metrics.completeness(known, observable) == pytest.approx(16 / 36)
+    known[2, 2] = False  # an interior cell needs to be known itself
+    assert meter(known) == pytest.approx(35 / 36)
+    known[1:5, 1] = False  # the wall column beside an unseen free column is no longer tolerated, except corners
+    # wall cells (0..5, 0): rows 0 and 5 are corners whose 3x3 holds only unknown cells now; rows 1..4 too
+    assert meter(known) == pytest.approx((36 - 1 - 4 - 6) / 36)
+    assert metrics.CompletenessMeter(np.zeros((3, 3), dtype=bool))(np.ones((3, 3), dtype=bool)) == 0.0
+    with pytest.raises(ValueError, match="differ in shape"):
+        meter(known[:, :2])
+
+
 def _traj(n=20):
     t = np.arange(n, dtype=float)
     poses = np.column_stack((np.cos(t / 5) * 3, np.sin(t / 5) * 3, t / 5 + math.pi / 2))

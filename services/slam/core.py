@@ -98,6 +98,7 @@ class Slam:
                     f"{None if grid is None else (grid.height, grid.width)}"
                 )
         self.observable = observable
+        self._completeness = None if observable is None else metrics.CompletenessMeter(observable)
         self.n_kf = 0
         self._kf_pts: list[np.ndarray] = []  # hits, sensor frame (float32)
         self._kf_free: list[np.ndarray] = []  # free end points of no-return beams, sensor frame
@@ -598,7 +599,7 @@ class Slam:
         lit = metrics.completeness_literal(known)
         if self.observable is None:
             return (math.nan, lit)
-        return (metrics.completeness(known, self.observable), lit)
+        return (self._completeness(known), lit)
 
     def grid_cells(self) -> np.ndarray:
         return self.grid.cells()
