@@ -134,3 +134,18 @@ def test_intel_first_300_s_relation_error():
     assert out["trans_err_mean_m"] < 0.035, out  # measured 0.019 m
     assert out["rot_err_mean_deg"] < 0.6, out
     assert out["realtime_factor"] > 5
+
+
+def test_service_warm_up_compiles_then_leaves_a_fresh_slam():
+    from daslam.shared import messages as msg
+    from daslam.slam.main import _box_room_ranges, warm_up
+
+    geo = msg.ScanGeometry(0.0, 2 * math.pi / 360, 0.12, 3.5, 360)
+    ranges = _box_room_ranges((0.5, 0.0, 0.0), geo, 2.5)
+    assert ranges[0] == pytest.approx(2.0) and ranges[90] == pytest.approx(2.5) and ranges[180] == pytest.approx(3.0)
+    slam = Slam(SlamConfig())
+    seen = []
+    real_reset = slam.reset
+    slam.reset = lambda *a, **k: (seen.append(getattr(slam, "n_kf", 0)), real_reset(*a, **k))
+    assert warm_up(slam, geo) > 0
+    assert seen == [0, 12] and slam.n_kf == 0  # it made keyframes, then dropped them

@@ -45,6 +45,20 @@ class Simulator:
         lid = cfg.sim.lidar
         self.geometry = msg.ScanGeometry(0.0, 2 * math.pi / lid.beams, lid.range_min_m, lid.range_max_m, lid.beams)
 
+    def warm_up(self) -> float:
+        """Step and scan once in a small walled room so numba compiles (or loads from its cache) the ray caster
+        before the service declares itself alive: the first reset must meet the client's deadline. The room is
+        replaced by the first reset's map. Returns the seconds taken."""
+        t0 = time.perf_counter()
+        solid = np.zeros((40, 40), dtype=bool)
+        solid[[0, -1], :] = solid[:, [0, -1]] = True
+        self.world.load(solid, 0.05, (0.0, 0.0))
+        self.world.reset((1.0, 1.0, 0.0), self.rng)
+        self.world.step(0.1, 0.1, self.rng)
+        self.world.scan(self.rng)
+        self.map = None
+        return time.perf_counter() - t0
+
     # --- reset -----------------------------------------------------------------------------------------------
     def handle_reset(self, req: msg.SimReset) -> msg.SimResetReply:
         try:
@@ -121,6 +135,7 @@ def record_frame(rec, frame: msg.Frame, x: float, y: float, theta: float) -> Non
 def main(cfg: DaslamConfig) -> None:
     world = cfg.world
     sim = Simulator(cfg)
+    log.info("sim of world %s warmed up in %.2f s", world, sim.warm_up())
     free = cfg.sim.mode == "free"
     tick_s = cfg.sim.control_period_s / cfg.sim.real_time_factor
     latest = (0.0, 0.0)

@@ -11,6 +11,8 @@ The SLAM never reads the ground truth. Frames of another episode than the last r
 from __future__ import annotations
 
 import logging
+import math
+import time
 from collections import Counter
 
 import numpy as np
@@ -115,9 +117,38 @@ class SlamRecording:
         self.loops = state.loop_closures
 
 
+def _box_room_ranges(pose: tuple[float, float, float], geometry: msg.ScanGeometry, half_m: float) -> np.ndarray:
+    """Ranges from ``pose`` to the walls of the square room [-half_m, half_m]^2 (for the warm-up)."""
+    a = geometry.angles() + pose[2]
+    c, s = np.cos(a), np.sin(a)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (half_m - pose[0]) / c, np.where(c < 0, (-half_m - pose[0]) / c, np.inf))
+        ty = np.where(s > 0, (half_m - pose[1]) / s, np.where(s < 0, (-half_m - pose[1]) / s, np.inf))
+    return np.minimum(tx, ty).astype(np.float32)
+
+
+def warm_up(slam: Slam, geometry: msg.ScanGeometry, keyframes: int = 12) -> float:
+    """Drive the SLAM through a few keyframes in a synthetic room so numba compiles (or loads from its cache) the
+    grid and matcher kernels before the service declares itself alive: the first real frame must meet the client's
+    step deadline (a cold compile of two services at once took more than its 10 s here). Returns seconds taken."""
+    t0 = time.perf_counter()
+    step_m = max(slam.cfg.keyframe_distance_m * 1.25, 0.05)
+    for k in range(keyframes):
+        pose = (-1.0 + step_m * k, 0.2 * math.sin(k), 0.1 * k)
+        if k == 0:
+            slam.reset(pose)
+        slam.process(_box_room_ranges(pose, geometry, 2.5), geometry, pose, 0.1 * k)
+    slam.reset((0.0, 0.0, 0.0))
+    return time.perf_counter() - t0
+
+
 def main(cfg: DaslamConfig) -> None:
     world = cfg.world
     service = SlamService(cfg)
+    lid = cfg.sim.lidar
+    took = warm_up(service.slam, msg.ScanGeometry(0.0, 2 * math.pi / lid.beams, lid.range_min_m, lid.range_max_m,
+                                                  lid.beams))
+    log.info("slam of world %s warmed up in %.1f s", world, took)
     # the recorder is closed (flushed) last, after the node, also when the loop ends by SIGINT/SIGTERM
     with open_recorder(cfg, keys.SLAM) as rec, Node(cfg.zenoh.router_endpoint, world, keys.SLAM,
                                                     cfg.zenoh.lease_ms) as node:
