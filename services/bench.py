@@ -11,10 +11,9 @@ import timeit
 
 import numpy as np
 
+from daslam.agent.env import ACTIONS
 from daslam.shared import messages as msg
 from daslam.shared.config import DaslamConfig
-
-ACTIONS = [(0.5, 0.0), (0.05, 0.3), (0.05, -0.3)]
 
 
 def codec() -> dict:
@@ -118,32 +117,37 @@ def zenoh_rtt(endpoint: str, rounds: int = 2000) -> dict:
 
 
 # --- compute limits ------------------------------------------------------------------------------------------
-def random_policy_steps(world, steps: int, map_name: str = "env1", max_episode_steps: int = 1000,
-                        seed: int = 0) -> float:
-    """Steps/s of a random paper-action policy on ``world`` (InProcessWorld or WorldClient), resets included."""
-    rng = np.random.default_rng(seed)
-    done, episode = 0, 0
-    t0 = time.perf_counter()
+def vec_steps_per_s(venv, steps: int, warmup_steps: int = 200, on_step=None) -> float:
+    """Aggregate steps/s of random paper actions through ``venv`` (resets included, after a warm-up that fills the
+    JIT and map caches and Zenoh's routes); ``on_step(done)`` runs after each vector step."""
+    worlds = venv.num_envs
+    rng = np.random.default_rng(0)
+    venv.reset()
+    for _ in range(max(1, warmup_steps // worlds)):
+        venv.step(rng.integers(0, 3, worlds))
+    done, t0 = 0, time.perf_counter()
     while done < steps:
-        world.reset(map_name, seed=episode, start_index=episode)
-        episode += 1
-        for _ in range(max_episode_steps):
-            out = world.step(*ACTIONS[rng.integers(3)])
-            done += 1
-            if out.frame.collided or done >= steps:
-                break
+        venv.step(rng.integers(0, 3, worlds))
+        done += worlds
+        if on_step is not None:
+            on_step(done)
     return done / (time.perf_counter() - t0)
 
 
 def inprocess(cfg: DaslamConfig, steps: int) -> dict:
-    """The zero-transport limit: the same sim and SLAM logic in one process."""
+    """The zero-transport limit: the same sim and SLAM logic in this process, behind the same adapter
+    (:class:`ActiveSlamEnv` in a :class:`LockstepVecEnv`) as the lock-step figures, so the difference is transport."""
+    from daslam.agent.env import ActiveSlamEnv
+    from daslam.agent.vec_env import LockstepVecEnv
     from daslam.inprocess import InProcessWorld
 
-    world = InProcessWorld(cfg)
+    venv = LockstepVecEnv([lambda: ActiveSlamEnv(world="w0", reward="mc", map="env1", config=cfg,
+                                                 client=InProcessWorld(cfg))])
+    venv.seed(0)
     try:
-        return {"inprocess_steps_per_s": random_policy_steps(world, steps)}
+        return {"inprocess_steps_per_s": vec_steps_per_s(venv, steps)}
     finally:
-        world.close()
+        venv.close()
 
 
 def learner_ceiling(steps: int) -> dict:
@@ -210,18 +214,13 @@ def lockstep(cfg: DaslamConfig, worlds: int, steps: int, run_dir, rss_every: int
             launch.service("slam", w)
         launch.wait_ready()
         venv = ZenohVecEnv(cfg, ids, reward="mc", map="env1", seed=0)
+
+        def sample_rss(done: int) -> None:
+            if rss_every and done % rss_every < worlds:
+                rss.append((done, _rss_mb(_service_pids(launch))))
+
         try:
-            rng = np.random.default_rng(0)
-            venv.reset()
-            for _ in range(max(1, 200 // worlds)):  # warm-up: JIT caches, map cache, Zenoh routes
-                venv.step(rng.integers(0, 3, worlds))
-            done, t0 = 0, time.perf_counter()
-            while done < steps:
-                venv.step(rng.integers(0, 3, worlds))
-                done += worlds
-                if rss_every and done % rss_every < worlds:
-                    rss.append((done, _rss_mb(_service_pids(launch))))
-            rate = done / (time.perf_counter() - t0)
+            rate = vec_steps_per_s(venv, steps, on_step=sample_rss)
         finally:
             venv.close()
     return {"steps_per_s": rate, "rss": rss}

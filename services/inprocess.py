@@ -19,6 +19,7 @@ class InProcessWorld:
         self.slam = SlamService(cfg) if with_slam else None
         self.episode = 0
         self.seq = 0
+        self._pending: StepOutcome | None = None
 
     def reset(self, map_name: str, seed: int, start_index: int = 0, start_pose=None) -> ResetOutcome:
         self.episode += 1
@@ -40,6 +41,19 @@ class InProcessWorld:
         frame, truth = self.sim.step(v, w, self.seq)
         state = self.slam.handle_frame(frame)[0] if self.slam is not None else None
         return StepOutcome(frame, truth, state)
+
+    # the WorldClient interface the env uses: the step computes at send(), gather() hands it over
+    def wait_ready(self, timeout_s: float | None = None) -> None:
+        pass
+
+    def send(self, v: float, w: float) -> None:
+        self._pending = self.step(v, w)
+
+    def gather(self) -> StepOutcome:
+        out, self._pending = self._pending, None
+        if out is None:
+            raise RuntimeError("gather() without a send()")
+        return out
 
     def close(self) -> None:
         self.sim.close()

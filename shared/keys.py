@@ -35,11 +35,6 @@ def sim_frame(world: str) -> str:
     return _key(world, "sim", "frame")
 
 
-def sim_truth(world: str) -> str:
-    """Sim -> evaluation/recording only: the ground-truth pose (the SLAM never subscribes to it)."""
-    return _key(world, "sim", "truth")
-
-
 def sim_cmd(world: str) -> str:
     """Agent -> sim: a :class:`~daslam.shared.messages.Cmd` velocity command."""
     return _key(world, "sim", "cmd")

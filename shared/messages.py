@@ -14,7 +14,7 @@ from typing import ClassVar, TypeVar
 import msgspec
 import numpy as np
 
-SCHEMA = 1
+SCHEMA = 2
 """Version of the wire format; a decoder rejects any other."""
 
 
@@ -53,11 +53,27 @@ class ScanGeometry(msgspec.Struct, array_like=True, frozen=True):
         return self.angle_min_rad + self.angle_increment_rad * np.arange(self.beams, dtype=np.float64)
 
 
+class Truth(Message, frozen=True, kw_only=True):
+    """Ground-truth pose of the robot after the frame with the same seq (for evaluation and recording only; it rides
+    in that :class:`Frame`, and the SLAM never reads it)."""
+
+    KIND: ClassVar[str] = "truth"
+    episode: int
+    seq: int
+    sim_time_s: float
+    x_m: float
+    y_m: float
+    theta_rad: float
+    clearance_m: float
+
+
 class Frame(Message, frozen=True, kw_only=True):
     """One control period of the sim: the scan, the integrated (noisy) wheel odometry and the collision flag.
 
     ``ranges`` are float32 metres, counter-clockwise from the robot's front; a beam with no return reads ``+inf``.
-    ``seq`` equals the seq of the command that produced this frame (0 for the frame of a reset).
+    ``seq`` equals the seq of the command that produced this frame (0 for the frame of a reset). ``truth`` is the
+    ground truth of the same instant, for the agent's evaluation and the recordings: it travels in the frame so a
+    lock-step step costs one put fewer (schema 2; schema 1 sent it on its own key). The SLAM ignores it.
     """
 
     KIND: ClassVar[str] = "frame"
@@ -72,6 +88,7 @@ class Frame(Message, frozen=True, kw_only=True):
     collided: bool
     geometry: ScanGeometry
     ranges: bytes
+    truth: Truth | None = None
 
     def ranges_array(self) -> np.ndarray:
         return np.frombuffer(self.ranges, dtype="<f4")
@@ -79,19 +96,6 @@ class Frame(Message, frozen=True, kw_only=True):
     @property
     def odom(self) -> tuple[float, float, float]:
         return (self.odom_x_m, self.odom_y_m, self.odom_theta_rad)
-
-
-class Truth(Message, frozen=True, kw_only=True):
-    """Ground-truth pose of the robot after the frame with the same seq (for evaluation and recording only)."""
-
-    KIND: ClassVar[str] = "truth"
-    episode: int
-    seq: int
-    sim_time_s: float
-    x_m: float
-    y_m: float
-    theta_rad: float
-    clearance_m: float
 
 
 # --- resets --------------------------------------------------------------------------------------------------

@@ -64,10 +64,12 @@ def test_resume_continues_toward_the_total(trained, tmp_path):
 
     ckpt = trained / "checkpoints" / "ppo_mc_1024_steps.zip"
     res = daslam("train", "--reward", "mc", "--map", "env1", "--steps", "1536", "--worlds", "1", "--out", "resumed",
-                 "--resume", str(ckpt), "--set", "train.progress_bar=false", tmp=tmp_path)
+                 "--resume", str(ckpt), "--set", "train.progress_bar=false", "--set", "train.ppo.ent_coef=0.02",
+                 tmp=tmp_path)
     assert res.returncode == 0, res.stdout + res.stderr
     model = PPO.load(tmp_path / "resumed" / "model.zip", device="cpu")
     assert model.num_timesteps == 1024 + 512  # two more rollouts of 256 with 1 world, reset_num_timesteps=False
+    assert model.ent_coef == 0.02 and model.n_steps == 256  # the override applies; the rest is the checkpoint's
 
 
 def test_eval_writes_json_maps_and_trajectories(trained, tmp_path):

@@ -11,6 +11,7 @@ shares one session per process, :mod:`daslam.agent.vec_env`).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import gymnasium as gym
@@ -40,17 +41,21 @@ BEAM_ANGLES_DEG = (0.0, 45.0, 90.0, -45.0, -90.0)
 OBS_SIZE = len(BEAM_ANGLES_DEG) + len(ACTIONS) + 1
 
 
+@functools.lru_cache(maxsize=16)
 def beam_indices(geometry: msg.ScanGeometry) -> np.ndarray:
-    """Indices of :data:`BEAM_ANGLES_DEG` in a scan of ``geometry`` (nearest beam, wrapping around)."""
+    """Indices of :data:`BEAM_ANGLES_DEG` in a scan of ``geometry`` (nearest beam, wrapping around; read-only,
+    computed once per geometry)."""
     a = np.radians(BEAM_ANGLES_DEG) - geometry.angle_min_rad
-    return np.rint(a / geometry.angle_increment_rad).astype(np.int64) % geometry.beams
+    idx = np.rint(a / geometry.angle_increment_rad).astype(np.int64) % geometry.beams
+    idx.flags.writeable = False
+    return idx
 
 
 def scan_features(frame: msg.Frame) -> np.ndarray:
     """The 5 observed ranges divided by the max range; no return (inf) and NaN read 1.0; clipped to [0, 1]."""
     r = frame.ranges_array()[beam_indices(frame.geometry)].astype(np.float64) / frame.geometry.range_max_m
-    r = np.where(np.isfinite(r), r, 1.0)
-    return np.clip(r, 0.0, 1.0)
+    r[~np.isfinite(r)] = 1.0
+    return np.clip(r, 0.0, 1.0, out=r)
 
 
 def ub_reward(d_opt: float, eta: float) -> float:
@@ -81,7 +86,7 @@ class WatchedWorldClient(WorldClient):
         def on_token(sample: zenoh.Sample) -> None:  # zenoh thread: only enqueue
             service = watched.get(str(sample.key_expr))
             if service is not None and sample.kind == zenoh.SampleKind.DELETE:
-                q.put(("lost", service.encode()))
+                q.put(("lost", service))
 
         self._declared.append(session.liveliness().declare_subscriber(keys.alive_any(world), on_token))
         if self._grid_querier is not None:

@@ -48,10 +48,12 @@ def train(cfg: DaslamConfig, out: Path | None = None, resume: Path | None = None
         venv = ZenohVecEnv(cfg, worlds, reward=tc.reward, map=tc.map, seed=tc.seed, router=endpoint, recover=True)
         env = VecMonitor(venv, filename=str(run_dir / "monitor"), info_keywords=("completeness", "path_length_m"))
         try:
-            # 4. The model: SB3 defaults (the paper), or a checkpoint to continue.
+            # 4. The model: SB3 defaults (the paper), or a checkpoint to continue; `train.ppo` overrides apply to
+            #    a resumed model too (SB3 sets them before it rebuilds the rollout buffer).
             if resume is not None:
-                model = PPO.load(resume, env=env, device="cpu", tensorboard_log=str(run_dir / "tb"))
-                echo(f"resuming {resume} at {model.num_timesteps} of {tc.total_timesteps} steps")
+                model = PPO.load(resume, env=env, device="cpu", tensorboard_log=str(run_dir / "tb"), **tc.ppo)
+                echo(f"resuming {resume} at {model.num_timesteps} of {tc.total_timesteps} steps"
+                     + (f" with {tc.ppo}" if tc.ppo else ""))
             else:
                 model = PPO("MlpPolicy", env, seed=tc.seed, device="cpu", tensorboard_log=str(run_dir / "tb"),
                             verbose=0, **tc.ppo)

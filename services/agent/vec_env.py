@@ -11,8 +11,6 @@ One session per process, opened here (so after any fork), closed in :meth:`close
 from __future__ import annotations
 
 import logging
-from copy import deepcopy
-
 import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
@@ -29,7 +27,39 @@ def world_ids(n: int) -> list[str]:
     return [f"w{i}" for i in range(n)]
 
 
-class ZenohVecEnv(DummyVecEnv):
+class LockstepVecEnv(DummyVecEnv):
+    """:class:`DummyVecEnv` over :class:`ActiveSlamEnv` sub-envs that steps them concurrently: every world gets its
+    command, then every world is gathered. Infos are new dicts each step, so they are returned as they are (SB3's
+    deep copy of them cost about a tenth of a lock-step step). Works with any world client the sub-envs hold; the
+    benchmark runs it over in-process worlds for the zero-transport limit, through the same adapter code."""
+
+    recover = False
+    service_errors = 0
+
+    def step_wait(self) -> VecEnvStepReturn:
+        envs: list[ActiveSlamEnv] = self.envs  # type: ignore[assignment]
+        for env, action in zip(envs, self.actions):
+            env.send(action)  # all worlds start computing ...
+        for i, env in enumerate(envs):
+            try:
+                obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = env.collect()  # ... then gather
+            except ServiceUnavailable as exc:
+                if not self.recover:
+                    raise
+                self.service_errors += 1
+                log.warning("%s; ending that episode and resetting the world", exc)
+                obs, terminated, truncated = self.buf_obs[None][i].copy(), False, True
+                self.buf_rews[i], self.buf_infos[i] = 0.0, {**env.last_info, "service_error": str(exc)}
+            self.buf_dones[i] = terminated or truncated
+            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[i]:
+                self.buf_infos[i]["terminal_observation"] = obs
+                obs, self.reset_infos[i] = env.reset()
+            self._save_obs(i, obs)
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
+
+
+class ZenohVecEnv(LockstepVecEnv):
     """N :class:`ActiveSlamEnv` sub-envs, one per world, sharing one Zenoh session and stepped concurrently.
 
     ``seed`` seeds sub-env ``i`` with ``seed + i`` on the first reset (SB3's convention). With ``recover``, a world
@@ -59,28 +89,6 @@ class ZenohVecEnv(DummyVecEnv):
         if seed is not None:
             self.seed(seed)
         self._closed = False
-
-    def step_wait(self) -> VecEnvStepReturn:
-        envs: list[ActiveSlamEnv] = self.envs  # type: ignore[assignment]
-        for env, action in zip(envs, self.actions):
-            env.send(action)  # all worlds start computing ...
-        for i, env in enumerate(envs):
-            try:
-                obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = env.collect()  # ... then gather
-            except ServiceUnavailable as exc:
-                if not self.recover:
-                    raise
-                self.service_errors += 1
-                log.warning("%s; ending that episode and resetting the world", exc)
-                obs, terminated, truncated = self.buf_obs[None][i].copy(), False, True
-                self.buf_rews[i], self.buf_infos[i] = 0.0, {**env.last_info, "service_error": str(exc)}
-            self.buf_dones[i] = terminated or truncated
-            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
-            if self.buf_dones[i]:
-                self.buf_infos[i]["terminal_observation"] = obs
-                obs, self.reset_infos[i] = env.reset()
-            self._save_obs(i, obs)
-        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), deepcopy(self.buf_infos)
 
     def close(self) -> None:
         if getattr(self, "_closed", True):

@@ -8,6 +8,7 @@ it and what it did not send.
 from __future__ import annotations
 
 import queue
+import threading
 import time
 from dataclasses import dataclass
 
@@ -33,28 +34,53 @@ class ResetOutcome:
 
 
 class WorldClient:
-    """Drive one world. ``with_slam`` adds the SLAM to the lock-step (reset both, wait for its state each step)."""
+    """Drive one world. ``with_slam`` adds the SLAM to the lock-step (reset both, wait for its state each step).
+
+    A step's messages (the sim's frame, with the truth inside, and the SLAM's state) are matched to the step in
+    the Zenoh callbacks, which only decode and compare under a short lock; the main thread is woken once per step,
+    when the step is complete, instead of once per message (each wake-up of a sleeping thread costs tens of
+    microseconds here, a sizeable share of a lock-step step).
+    """
 
     def __init__(self, session: zenoh.Session, world: str, with_slam: bool = True, timeout_s: float = 10.0):
         self.session, self.world, self.with_slam, self.timeout_s = session, world, with_slam, timeout_s
         self.episode = 0
         self.seq = 0
         self.rejected = 0
-        self._q: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-        q = self._q
-        self._declared = [
-            session.declare_subscriber(keys.sim_frame(world), lambda s: q.put(("frame", s.payload.to_bytes()))),
-            session.declare_subscriber(keys.sim_truth(world), lambda s: q.put(("truth", s.payload.to_bytes()))),
-        ]
+        self._q: queue.SimpleQueue[tuple[str, object]] = queue.SimpleQueue()  # ("step", outcome) | ("lost", name)
+        self._lock = threading.Lock()
+        self._want: tuple[int, int] | None = None  # (episode, seq) of the step in flight
+        self._got: dict[str, msg.Message] = {}
+        self._need = 2 if with_slam else 1
+        self._declared = [session.declare_subscriber(keys.sim_frame(world), self._on("frame", msg.Frame))]
         if with_slam:
-            self._declared.append(
-                session.declare_subscriber(keys.slam_state(world), lambda s: q.put(("state", s.payload.to_bytes())))
-            )
+            self._declared.append(session.declare_subscriber(keys.slam_state(world), self._on("state", msg.SlamState)))
         self._cmd = session.declare_publisher(keys.sim_cmd(world), congestion_control=zenoh.CongestionControl.BLOCK,
                                               express=True)
         self._sim_reset = session.declare_querier(keys.sim_reset(world), timeout=timeout_s)
         self._slam_reset = session.declare_querier(keys.slam_reset(world), timeout=timeout_s) if with_slam else None
         self._declared += [self._cmd, self._sim_reset] + ([self._slam_reset] if with_slam else [])
+
+    def _on(self, kind: str, cls: type[msg.Message]):
+        def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: decode, match, enqueue; never block
+            try:
+                m = msg.decode(sample.payload.to_bytes(), cls)
+            except msg.MessageDecodeError:
+                with self._lock:
+                    self.rejected += 1  # someone else's garbage on our keys: count it
+                return
+            with self._lock:
+                if self._want is None or (m.episode, m.seq) != self._want:
+                    return  # a late message of an abandoned step or episode
+                self._got[kind] = m
+                if len(self._got) < self._need:
+                    return
+                frame = self._got["frame"]
+                out = StepOutcome(frame, frame.truth, self._got.get("state"))
+                self._want, self._got = None, {}
+            self._q.put(("step", out))
+
+        return on_sample
 
     def wait_ready(self, timeout_s: float | None = None) -> None:
         services = [keys.SIM] + ([keys.SLAM] if self.with_slam else [])
@@ -72,6 +98,8 @@ class WorldClient:
     def reset(self, map_name: str, seed: int, start_index: int = 0, start_pose=None) -> ResetOutcome:
         self.episode += 1
         self.seq = 0
+        with self._lock:
+            self._want, self._got = None, {}
         self._drain()
         req = msg.SimReset(episode=self.episode, map=map_name, seed=seed, start_index=start_index,
                            start_pose=start_pose)
@@ -92,40 +120,38 @@ class WorldClient:
     # --- step ------------------------------------------------------------------------------------------------
     def send(self, v: float, w: float) -> None:
         self.seq += 1
+        with self._lock:  # armed before the put: the answer may arrive before put() returns
+            self._want, self._got = (self.episode, self.seq), {}
         self._cmd.put(msg.encode(msg.Cmd(episode=self.episode, seq=self.seq, v_mps=float(v), w_radps=float(w))))
 
     def gather(self) -> StepOutcome:
-        """Wait for the frame, truth (and state) of the last command sent."""
-        want = {"frame": None, "truth": None, **({"state": None} if self.with_slam else {})}
-        kinds = {"frame": msg.Frame, "truth": msg.Truth, "state": msg.SlamState}
+        """Wait for the frame (with its truth) and the state of the last command sent."""
         deadline = time.monotonic() + self.timeout_s
-        while any(v is None for v in want.values()):
+        while True:
             left = deadline - time.monotonic()
             try:
-                kind, data = self._q.get(timeout=max(left, 0.0)) if left > 0 else self._q.get_nowait()
+                kind, item = self._q.get(timeout=left) if left > 0 else self._q.get_nowait()
             except queue.Empty:
-                missing = [k for k, v in want.items() if v is None]
-                who = {"frame": "sim", "truth": "sim", "state": "slam"}
+                with self._lock:
+                    missing = [k for k in ("frame", "state")[: self._need] if k not in self._got]
+                who = {"frame": "sim", "state": "slam"}
                 raise ServiceUnavailable(
                     f"world {self.world}: no {' or '.join(missing)} for episode {self.episode} seq {self.seq} "
                     f"within {self.timeout_s:.1f} s; is the {who[missing[0]]} service of world {self.world} alive?"
                 ) from None
-            if kind == "lost":  # a watched liveliness token vanished (see WatchedWorldClient)
-                service = data.decode()
-                if service == keys.SLAM and not self.with_slam:
-                    continue
-                raise ServiceUnavailable(
-                    f"world {self.world}: the {service} service died during episode {self.episode} (step {self.seq}): "
-                    f"its liveliness token {keys.alive(self.world, service)} vanished; reset the env once it is back"
-                )
-            try:
-                m = msg.decode(data, kinds[kind])
-            except msg.MessageDecodeError:
-                self.rejected += 1  # someone else's garbage on our keys: count it, keep waiting
+            if kind == "step":
+                out: StepOutcome = item  # type: ignore[assignment]
+                if out.frame.episode == self.episode and out.frame.seq == self.seq:
+                    return out
                 continue
-            if m.episode == self.episode and m.seq == self.seq:
-                want[kind] = m
-        return StepOutcome(want["frame"], want["truth"], want.get("state"))
+            # a watched liveliness token vanished (see WatchedWorldClient)
+            service = item
+            if service == keys.SLAM and not self.with_slam:
+                continue
+            raise ServiceUnavailable(
+                f"world {self.world}: the {service} service died during episode {self.episode} (step {self.seq}): "
+                f"its liveliness token {keys.alive(self.world, service)} vanished; reset the env once it is back"
+            )
 
     def step(self, v: float, w: float) -> StepOutcome:
         self.send(v, w)

@@ -1,7 +1,7 @@
 """Simulator service: one world's pybullet scene, driven by velocity commands over Zenoh.
 
 Inputs:  ``sim/cmd`` (Cmd), ``sim/reset`` (queryable: SimReset -> SimResetReply)
-Outputs: ``sim/frame`` (Frame, reliable), ``sim/truth`` (Truth, reliable), liveliness ``alive/sim``
+Outputs: ``sim/frame`` (Frame with its Truth inside, reliable), liveliness ``alive/sim``
 
 Lock-step mode advances one control period per command and the frame carries the command's (episode, seq).
 Free-running mode advances at ``real_time_factor`` holding the newest command; frames count their own seq.
@@ -101,6 +101,7 @@ class Simulator:
         return None
 
     def step(self, v: float, w: float, seq: int) -> tuple[msg.Frame, msg.Truth]:
+        """Advance one control period; the frame carries the truth too (``frame.truth is truth``)."""
         result = self.world.step(v, w, self.rng)
         self.seq = seq
         return self._observe(v, w, result.collided, result.clearance_m)
@@ -109,12 +110,12 @@ class Simulator:
         ranges = self.world.scan(self.rng)
         ox, oy, oth = (float(v) for v in self.world.odometry.pose)
         t = float(self.world.time_s)
-        frame = msg.Frame(episode=self.episode, seq=self.seq, sim_time_s=t, odom_x_m=ox, odom_y_m=oy,
-                          odom_theta_rad=oth, v_mps=v, w_radps=w, collided=collided, geometry=self.geometry,
-                          ranges=ranges.tobytes())
         x, y, th = (float(v) for v in self.world.pose)
         truth = msg.Truth(episode=self.episode, seq=self.seq, sim_time_s=t, x_m=x, y_m=y, theta_rad=th,
                           clearance_m=float(clearance))
+        frame = msg.Frame(episode=self.episode, seq=self.seq, sim_time_s=t, odom_x_m=ox, odom_y_m=oy,
+                          odom_theta_rad=oth, v_mps=v, w_radps=w, collided=collided, geometry=self.geometry,
+                          ranges=ranges.tobytes(), truth=truth)
         return frame, truth
 
     def close(self) -> None:
@@ -146,13 +147,11 @@ def main(cfg: DaslamConfig) -> None:
         node.subscribe("cmd", keys.sim_cmd(world))
         node.serve("reset", keys.sim_reset(world))
         node.publisher("frame", keys.sim_frame(world))
-        node.publisher("truth", keys.sim_truth(world))
         node.announce()
         log.info("sim of world %s up (%s mode) on %s", world, cfg.sim.mode, cfg.zenoh.router_endpoint)
 
         def publish(frame: msg.Frame, truth: msg.Truth) -> None:
-            node.put("frame", msg.encode(frame))
-            node.put("truth", msg.encode(truth))
+            node.put("frame", msg.encode(frame))  # the truth rides inside: one put per step
             if rec.enabled:
                 record_frame(rec, frame, truth.x_m, truth.y_m, truth.theta_rad)
 
