@@ -183,6 +183,30 @@ class OccupancyMap:
         bound = ndimage.binary_dilation(region, structure=_EIGHT) & self.occupied
         return region | bound
 
+    def random_free_pose(self, rng: np.random.Generator, clearance_m: float) -> Pose:
+        """A start pose drawn uniformly from the free cells, reachable from the first start pose, that are at
+        least ``clearance_m`` from any solid cell, with a uniform yaw (training's random starts). Raises
+        :class:`MapError` if no cell has that much clearance."""
+        cells = self._roomy_cells(round(float(clearance_m), 6))
+        if len(cells) == 0:
+            raise MapError(f"map {self.name}: no reachable free cell has {clearance_m} m of clearance")
+        row, col = cells[int(rng.integers(len(cells)))]
+        x, y = self.cell_center(int(row), int(col))
+        return (float(x), float(y), float(rng.uniform(-math.pi, math.pi)))
+
+    def _roomy_cells(self, clearance_m: float) -> np.ndarray:
+        cache = self.__dict__.setdefault("_roomy_cache", {})
+        if clearance_m not in cache:
+            row, col = self.cell_of(*self.start_poses[0][:2])
+            region = _component(self.free, row, col, _FOUR)
+            cache[clearance_m] = np.argwhere(region & (self.clearance_m() >= clearance_m))
+        return cache[clearance_m]
+
+    @cached_property
+    def free_component_labels(self) -> np.ndarray:
+        """4-connected labels of the free cells (0 elsewhere): two starts with one label observe the same cells."""
+        return _readonly(ndimage.label(self.free, structure=_FOUR)[0])
+
     def _kind(self, row: int, col: int) -> str:
         return "free" if self.free[row, col] else "occupied" if self.occupied[row, col] else "unknown"
 

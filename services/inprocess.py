@@ -21,11 +21,13 @@ class InProcessWorld:
         self.seq = 0
         self._pending: StepOutcome | None = None
 
-    def reset(self, map_name: str, seed: int, start_index: int = 0, start_pose=None) -> ResetOutcome:
+    def reset(self, map_name: str, seed: int, start_index: int = 0, start_pose=None,
+              random_start_clearance_m: float | None = None) -> ResetOutcome:
         self.episode += 1
         self.seq = 0
         reply = self.sim.handle_reset(msg.SimReset(episode=self.episode, map=map_name, seed=seed,
-                                                   start_index=start_index, start_pose=start_pose))
+                                                   start_index=start_index, start_pose=start_pose,
+                                                   random_start_clearance_m=random_start_clearance_m))
         if not reply.ok:
             raise ValueError(reply.error)
         state = None

@@ -162,6 +162,10 @@ class AgentConfig(Section):
     max_episode_steps: int = Field(1000, ge=1, description="Training truncation (paper: 1000)")
     step_timeout_s: float = Field(10.0, gt=0, description="Deadline for a frame/state after a command")
     entropy_scale_nats: float = Field(20.0, gt=0, description="UB observation: pose entropy / this, clipped to [-1, 1]")
+    start: Literal["map", "random"] = Field(
+        "map", description="Where reset starts an episode: one of the map's start poses (the paper), or a random "
+        "reachable free pose with random_start_clearance_m of clearance and a uniform yaw (drawn by the sim)")
+    random_start_clearance_m: float = Field(0.3, gt=0, description="Clearance of random starts (agent.start=random)")
 
 
 class TrainConfig(Section):

@@ -112,7 +112,9 @@ class GridInfo(msgspec.Struct, array_like=True, frozen=True):
 class SimReset(Message, frozen=True, kw_only=True):
     """Start an episode. ``map`` is a built-in map name or a map_server YAML path on the sim's host.
 
-    ``start_index`` picks one of the map's start poses (cycled); an explicit ``start_pose`` overrides it.
+    ``start_index`` picks one of the map's start poses (cycled); an explicit ``start_pose`` overrides it;
+    ``random_start_clearance_m`` (when no ``start_pose``) has the sim draw the start from the map's reachable free
+    cells with that much clearance, uniform yaw, from ``seed`` (training's random starts).
     """
 
     KIND: ClassVar[str] = "sim_reset"
@@ -121,6 +123,7 @@ class SimReset(Message, frozen=True, kw_only=True):
     seed: int
     start_index: int = 0
     start_pose: tuple[float, float, float] | None = None
+    random_start_clearance_m: float | None = None
 
 
 class SimResetReply(Message, frozen=True, kw_only=True):

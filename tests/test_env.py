@@ -48,10 +48,11 @@ class FakeClient:
                              y_m=0.0, theta_rad=0.0, cov=cov, d_opt=self.d_opt, entropy=-10.0 + self.seq,
                              completeness=c, completeness_literal=c / 2, keyframes=1, loop_closures=0)
 
-    def reset(self, map_name, seed, start_index=0, start_pose=None):
+    def reset(self, map_name, seed, start_index=0, start_pose=None, random_start_clearance_m=None):
         self.episode += 1
         self.seq = 0
-        self.resets.append({"map": map_name, "seed": seed, "start_index": start_index, "start_pose": start_pose})
+        self.resets.append({"map": map_name, "seed": seed, "start_index": start_index, "start_pose": start_pose,
+                            "random_start_clearance_m": random_start_clearance_m})
         sim = msg.SimResetReply(episode=self.episode, ok=True, start_pose=(0.0, 0.0, 0.0))
         return ResetOutcome(sim, self._frame(), self._state())
 
@@ -137,6 +138,24 @@ def test_reset_draws_start_and_sim_seed_from_np_random_reproducibly():
     assert a == c and b == d and a != b
     env.reset(options={"start_index": 3, "map": "env3"})
     assert client.resets[-1]["start_index"] == 3 and client.resets[-1]["map"] == "env3"
+
+
+def test_random_starts_come_from_the_sim_reproducibly_and_listed_starts_stay_available():
+    from daslam.inprocess import InProcessWorld
+    from daslam.maps import load_map
+
+    cfg = config_mod.load(environ={}, overrides={"agent": {"start": "random"}})
+    env = ActiveSlamEnv(reward="mc", map="env1", config=cfg, client=InProcessWorld(cfg))
+    m = load_map("env1")
+    starts = [env.reset(seed=s)[1]["start_pose"] for s in (1, 2, 3, 1)]
+    assert starts[0] == starts[3] and len(set(starts[:3])) == 3
+    for x, y, _ in starts:
+        assert m.clearance_at(x, y) >= cfg.agent.random_start_clearance_m
+        assert tuple(round(v, 6) for v in (x, y)) not in {p[:2] for p in m.start_poses}
+    _, info = env.reset(options={"start_index": 1})
+    assert info["start_pose"] == pytest.approx(m.start_poses[1])
+    obs, _, term, trunc, info = env.step(0)
+    assert obs in env.observation_space and 0 < info["completeness"] <= 1
 
 
 def test_invalid_arguments_are_refused():

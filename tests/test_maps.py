@@ -404,3 +404,18 @@ def test_unknown_name_or_path():
         load_map("env9")
     with pytest.raises(MapError, match="no such map file"):
         load_map(Path("/nonexistent/map.yaml"))
+
+
+def test_random_free_pose_is_reachable_roomy_and_seeded(tmp_path):
+    img = room(12, 20)
+    img[:, 10:12] = 0  # a wall splitting the room in two; the first start is on the left
+    path = write_map(tmp_path, img, extra="start_poses:\n  - [1.5, 2.5, 0.0]\n")
+    m = load_map(path)
+    draws = [m.random_free_pose(np.random.default_rng(s), 0.15) for s in range(200)]
+    assert draws[:5] == [m.random_free_pose(np.random.default_rng(s), 0.15) for s in range(5)]
+    for x, y, yaw in draws:
+        assert m.clearance_at(x, y) >= 0.15 and x < 2.0  # the left room only: the right is unreachable
+        assert -np.pi <= yaw <= np.pi
+    assert len({(x, y) for x, y, _ in draws}) > 10 and np.ptp([yaw for *_, yaw in draws]) > 5.0
+    with pytest.raises(MapError, match="no reachable free cell has 5.0 m of clearance"):
+        m.random_free_pose(np.random.default_rng(0), 5.0)

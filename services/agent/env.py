@@ -156,7 +156,9 @@ class ActiveSlamEnv(gym.Env):
 
     ``reset`` draws a start pose index (cycled through the map's start poses) and the simulator's seed from
     ``self.np_random``; ``options={"start_index": k}`` or ``{"start_pose": (x, y, yaw)}`` pins the start pose,
-    ``{"map": name}`` changes the map.
+    ``{"map": name}`` changes the map. With ``agent.start = "random"`` a reset without those options starts at a
+    random reachable free pose with ``agent.random_start_clearance_m`` of clearance and a uniform yaw (the sim
+    draws it from the episode's seed, so it is reproducible too).
 
     ## Episode End
 
@@ -300,10 +302,14 @@ class ActiveSlamEnv(gym.Env):
         start_index = int(options.get("start_index", self.np_random.integers(0, 2**31 - 1)))
         sim_seed = int(self.np_random.integers(0, 2**31 - 1))
         start_pose = options.get("start_pose")
+        random_clearance = None
+        if self.cfg.agent.start == "random" and "start_index" not in options and start_pose is None:
+            random_clearance = self.cfg.agent.random_start_clearance_m
         self._active = False
         self._wait_ready()
         try:
-            out = self.client.reset(self.map_name, sim_seed, start_index=start_index, start_pose=start_pose)
+            out = self.client.reset(self.map_name, sim_seed, start_index=start_index, start_pose=start_pose,
+                                    random_start_clearance_m=random_clearance)
         except ServiceUnavailable:
             self._need_ready = True
             raise

@@ -95,14 +95,15 @@ class WorldClient:
             raise ServiceUnavailable(f"{what} of world {self.world} answered with an error: {reply.err.payload}")
         raise ServiceUnavailable(f"{what} of world {self.world} did not answer within {self.timeout_s:.1f} s")
 
-    def reset(self, map_name: str, seed: int, start_index: int = 0, start_pose=None) -> ResetOutcome:
+    def reset(self, map_name: str, seed: int, start_index: int = 0, start_pose=None,
+              random_start_clearance_m: float | None = None) -> ResetOutcome:
         self.episode += 1
         self.seq = 0
         with self._lock:
             self._want, self._got = None, {}
         self._drain()
         req = msg.SimReset(episode=self.episode, map=map_name, seed=seed, start_index=start_index,
-                           start_pose=start_pose)
+                           start_pose=start_pose, random_start_clearance_m=random_start_clearance_m)
         reply = msg.decode(self._query(self._sim_reset, "sim reset", msg.encode(req)), msg.SimResetReply)
         if not reply.ok:
             raise ValueError(f"sim of world {self.world} refused the reset: {reply.error}")

@@ -70,6 +70,11 @@ class Simulator:
             self.map = m
         if req.start_pose is not None:
             start = tuple(float(v) for v in req.start_pose)
+        elif req.random_start_clearance_m is not None:
+            try:  # its own stream of the episode seed: the sim's noise stream stays as with a listed start
+                start = m.random_free_pose(np.random.default_rng([req.seed, 1]), req.random_start_clearance_m)
+            except MapError as exc:
+                return msg.SimResetReply(episode=req.episode, ok=False, error=str(exc))
         else:
             start = m.start_poses[req.start_index % len(m.start_poses)]
         if self.world.inside_solid(start) or self.world.clearance(start) < self.cfg.sim.collision_distance_m:
@@ -78,7 +83,9 @@ class Simulator:
         self.rng = np.random.default_rng(req.seed)
         self.episode, self.seq = req.episode, 0
         self.world.reset(start, self.rng)
-        key = (str(m.source), tuple(round(v, 6) for v in start))
+        # The observable cells depend only on the start's free component (random starts would grow a per-pose cache).
+        row, col = m.cell_of(start[0], start[1])
+        key = (str(m.source), int(m.free_component_labels[row, col]))
         if key not in self._observable_cache:
             self._observable_cache[key] = msg.pack_mask(m.observable_mask(start))
         frame, _ = self._observe(0.0, 0.0, collided=False, clearance=self.world.clearance(start))
