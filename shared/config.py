@@ -165,7 +165,9 @@ class AgentConfig(Section):
     start: Literal["map", "random"] = Field(
         "map", description="Where reset starts an episode: one of the map's start poses (the paper), or a random "
         "reachable free pose with random_start_clearance_m of clearance and a uniform yaw (drawn by the sim)")
-    random_start_clearance_m: float = Field(0.3, gt=0, description="Clearance of random starts (agent.start=random)")
+    random_start_clearance_m: float = Field(
+        0.4, gt=0, description="Clearance of random starts (agent.start=random): a quarter turn at the turn "
+        "actions' 0.167 m radius, plus the 0.12 m collision distance, fits; the map's listed starts have 0.43-0.53 m")
 
 
 class TrainConfig(Section):
