@@ -182,6 +182,8 @@ class TrainConfig(Section):
     ppo: dict[str, Any] = Field(default_factory=dict, description="Overrides of SB3 PPO defaults (empty = paper)")
     torch_threads: int = Field(1, ge=1, description="torch.set_num_threads (2 threads on 2 cores: 15x slower)")
     progress_bar: bool = True
+    reset_policy_head: bool = Field(False, description="On --resume, re-initialise the policy's last layer (nearly "
+                                    "uniform) and keep the features and critic: escapes a saturated policy")
 
 
 class EvalConfig(Section):

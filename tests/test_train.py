@@ -136,3 +136,30 @@ def test_eval_record_writes_every_services_recording(trained, tmp_path):
     assert {"agent-w0.rrd", "sim-w0.rrd", "slam-w0.rrd"} <= set(summary["files"])
     agent = summary["files"]["agent-w0.rrd"]["entities"]
     assert any(path.startswith(f"/w0") and "reward" in path for path in agent), sorted(agent)
+
+
+def test_reset_policy_head_makes_a_saturated_policy_uniform_and_keeps_the_rest():
+    import gymnasium as gym
+    import numpy as np
+    import torch
+    from stable_baselines3 import PPO
+
+    from daslam.agent.train import reset_policy_head
+
+    env = gym.make("CartPole-v1")
+    model = PPO("MlpPolicy", env, device="cpu", seed=0, n_steps=64, batch_size=32, n_epochs=1)
+    model.learn(64)  # the optimiser now holds moments for every parameter
+    with torch.no_grad():
+        model.policy.action_net.weight.fill_(5.0)  # saturate: one action at probability ~1 everywhere
+    obs = torch.as_tensor(np.stack([env.observation_space.sample() for _ in range(32)]))
+    kept = {n: p.detach().clone() for n, p in model.policy.named_parameters() if not n.startswith("action_net")}
+    value_before = model.policy.predict_values(obs).detach()
+
+    reset_policy_head(model)
+
+    probs = model.policy.get_distribution(obs).distribution.probs.detach().numpy()
+    assert np.allclose(probs, 0.5, atol=0.05)
+    assert all(torch.equal(p, kept[n]) for n, p in model.policy.named_parameters() if n in kept)
+    assert torch.equal(model.policy.predict_values(obs).detach(), value_before)
+    assert not any(p in model.policy.optimizer.state for p in model.policy.action_net.parameters())
+    model.learn(64)  # and it still trains

@@ -54,6 +54,9 @@ def train(cfg: DaslamConfig, out: Path | None = None, resume: Path | None = None
                 model = PPO.load(resume, env=env, device="cpu", tensorboard_log=str(run_dir / "tb"), **tc.ppo)
                 echo(f"resuming {resume} at {model.num_timesteps} of {tc.total_timesteps} steps"
                      + (f" with {tc.ppo}" if tc.ppo else ""))
+                if tc.reset_policy_head:
+                    reset_policy_head(model)
+                    echo("policy head re-initialised (a uniform policy on the learnt features and critic)")
             else:
                 model = PPO("MlpPolicy", env, seed=tc.seed, device="cpu", tensorboard_log=str(run_dir / "tb"),
                             verbose=0, **tc.ppo)
@@ -86,6 +89,21 @@ def train(cfg: DaslamConfig, out: Path | None = None, resume: Path | None = None
                     "steps_per_s": done / wall_s if wall_s > 0 else 0.0, "service_errors": venv.service_errors}
         finally:
             env.close()
+
+
+def reset_policy_head(model: PPO) -> None:
+    """Re-initialise the policy's last layer (``action_net``) as SB3 builds it (orthogonal, gain 0.01: a nearly
+    uniform policy) and drop its optimiser moments; the shared features, the value net and the step count stay.
+
+    Why: a PPO policy whose softmax has saturated (an action at probability ~1) never samples the alternatives,
+    so neither the clipped objective nor an entropy bonus (whose gradient vanishes at saturation) can move it.
+    Resetting the last layers is the remedy of Nikishin et al., "The Primacy Bias in Deep Reinforcement
+    Learning" (ICML 2022). See docs/agents.md, "Training protocol"."""
+    head = model.policy.action_net
+    torch.nn.init.orthogonal_(head.weight, gain=0.01)
+    torch.nn.init.zeros_(head.bias)
+    for p in head.parameters():
+        model.policy.optimizer.state.pop(p, None)
 
 
 class EpisodeMetrics(BaseCallback):
