@@ -1,0 +1,142 @@
+world: w0
+zenoh:
+  router_endpoint: tcp/127.0.0.1:7447
+  lease_ms: 2000
+  wait_timeout_s: 20.0
+sim:
+  control_period_s: 0.1
+  substep_s: 0.05
+  collision_distance_m: 0.12
+  mode: lockstep
+  real_time_factor: 1.0
+  robot:
+    wheel_radius_m: 0.033
+    track_width_m: 0.16
+    footprint_radius_m: 0.105
+    max_v_mps: 0.5
+    max_w_radps: 2.84
+  lidar:
+    beams: 360
+    range_min_m: 0.12
+    range_max_m: 3.5
+    range_noise_sd_m: 0.01
+  odom:
+    trans_sd_m_per_sqrt_m: 0.02
+    heading_sd_rad_per_sqrt_m: 0.02
+    heading_sd_rad_per_sqrt_rad: 0.05
+slam:
+  keyframe_distance_m: 0.2
+  keyframe_angle_rad: 0.17453292519943295
+  scan_max_range_m: 30.0
+  no_return_free_range_m: 3.5
+  min_points: 20
+  match_resolution_m: 0.05
+  match_sigma_m: 0.05
+  local_map_keyframes: 40
+  local_map_radius_m: 22.0
+  match_window_xy_m: 0.15
+  match_window_theta_rad: 0.10471975511965978
+  match_step_theta_rad: 0.008726646259971648
+  match_min_score: 0.35
+  match_cov_scale: 10.0
+  match_sd_floor_xy_m: 0.01
+  match_sd_floor_theta_rad: 0.005235987755982988
+  match_sd_max_xy_m: 1.0
+  match_sd_max_theta_rad: 0.5
+  submap_refresh_xy_m: 0.01
+  submap_refresh_theta_rad: 0.004363323129985824
+  submap_grow_margin_m: 5.0
+  odom_sd_floor_xy_m: 0.01
+  odom_sd_xy_per_m: 0.05
+  odom_sd_floor_theta_rad: 0.017453292519943295
+  odom_sd_theta_per_rad: 0.15
+  odom_sd_theta_per_m: 0.1
+  odom_jump_m: 1.0
+  odom_jump_rad: 1.2
+  odom_max_speed_mps: 2.0
+  odom_max_turn_radps: 4.0
+  match_recovery_window_xy_m: 0.6
+  match_recovery_window_theta_rad: 0.5235987755982988
+  loop_min_keyframe_gap: 40
+  loop_search_radius_m: 4.0
+  loop_max_candidates: 2
+  loop_every_keyframes: 1
+  loop_cooldown_keyframes: 2
+  loop_submap_stride: 10
+  loop_submap_cache: 24
+  loop_submap_keyframes: 25
+  loop_window_xy_m: 1.5
+  loop_window_theta_rad: 0.3490658503988659
+  loop_step_theta_rad: 0.008726646259971648
+  loop_max_levels: 5
+  loop_min_score: 0.55
+  loop_wide_after_keyframes: 20
+  loop_wide_every_keyframes: 5
+  loop_wide_radius_m: 10.0
+  loop_wide_window_xy_m: 5.0
+  loop_wide_window_theta_rad: 0.5235987755982988
+  loop_wide_min_score: 0.7
+  loop_wide_max_candidates: 3
+  loop_min_points: 60
+  loop_sd_floor_xy_m: 0.02
+  loop_sd_floor_theta_rad: 0.008726646259971648
+  loop_cauchy_k: 1.0
+  loop_extra_updates: 2
+  prior_sd_xy_m: 0.001
+  prior_sd_theta_rad: 0.001
+  isam_relinearize_threshold: 0.01
+  isam_relinearize_skip: 1
+  grid_resolution_m: 0.05
+  grid_initial_half_size_m: 10.0
+  grid_margin_m: 10.0
+  grid_logodds_hit: 0.85
+  grid_logodds_miss: -0.4
+  grid_logodds_min: -2.0
+  grid_logodds_max: 3.5
+  grid_rerender_delay_scans: 5
+  grid_rerender_min_interval_scans: 50
+  grid_rerender_shift_m: 0.02
+  grid_rerender_shift_rad: 0.008726646259971648
+  grid_rerender_chunk_keyframes: 5
+  grid_publish_every_frames: 10
+agent:
+  reward: mc
+  eta: 1.0
+  collision_reward: -100.0
+  max_episode_steps: 1000
+  step_timeout_s: 10.0
+  entropy_scale_nats: 20.0
+train:
+  reward: ub
+  map: env1
+  total_timesteps: 3000000
+  worlds: 2
+  seed: 0
+  checkpoint_every_steps: 50000
+  ppo:
+    ent_coef: 0.01
+  torch_threads: 1
+  progress_bar: false
+eval:
+  runs: 10
+  seed: 0
+  budget_s: 1500.0
+  full_coverage: 0.99
+  deterministic: true
+supervisor:
+  worlds: 1
+  startretries: 5
+  startsecs: 1
+  stopwaitsecs: 10
+  ready_timeout_s: 60.0
+record:
+  enabled: false
+  run_dir: null
+  recording_id: null
+  connect_viewer: null
+  grid_every_frames: 10
+  trajectory_every_frames: 5
+  graph_every_frames: 10
+  scan_every_frames: 1
+  batch_frames: 20
+  flush_timeout_s: 10.0
