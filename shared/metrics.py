@@ -16,26 +16,49 @@ import numpy as np
 
 
 # --- uncertainty ---------------------------------------------------------------------------------------------
-def _sym_eig(cov: np.ndarray) -> np.ndarray:
-    cov = np.asarray(cov, dtype=np.float64)
-    return np.linalg.eigvalsh(0.5 * (cov + cov.T))
+def _log_det_pd(cov: np.ndarray) -> float | None:
+    """``log det`` of the symmetric part of ``cov``, or None unless it is (finite and) positive definite.
+
+    A pose covariance is 3x3: there the pivots of a closed-form LDL^T factorisation give both the test and the
+    determinant, much faster than ``eigvalsh`` (the SLAM computes both metrics every frame); other sizes use the
+    eigenvalues."""
+    m = np.asarray(cov, dtype=np.float64)
+    if m.shape == (3, 3):
+        (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+        xy, xt, yt = 0.5 * (b + d), 0.5 * (c + g), 0.5 * (f + h)
+        # the pivots of an LDL^T (Cholesky) factorisation: all positive iff positive definite, and their product
+        # is the determinant (backward stable, unlike the cofactor expansion at condition numbers ~1e9)
+        p0 = a
+        if not p0 > 0.0:
+            return None
+        p1 = e - xy * xy / p0
+        if not p1 > 0.0:
+            return None
+        l21 = (yt - xt * xy / p0) / p1
+        p2 = i - xt * xt / p0 - l21 * l21 * p1
+        if not (p2 > 0.0 and math.isfinite(p0 * p1 * p2)):
+            return None
+        return math.log(p0) + math.log(p1) + math.log(p2)
+    ev = np.linalg.eigvalsh(0.5 * (m + m.T))
+    if not np.all(np.isfinite(ev)) or np.any(ev <= 0.0):
+        return None
+    return float(np.sum(np.log(ev)))
 
 
 def d_optimality(cov: np.ndarray) -> float:
-    """D-optimality ``exp(mean(log(eig(cov))))`` (geometric mean of the eigenvalues); ``inf`` if not positive."""
-    ev = _sym_eig(cov)
-    if not np.all(np.isfinite(ev)) or np.any(ev <= 0.0):
-        return math.inf
-    return float(np.exp(np.mean(np.log(ev))))
+    """D-optimality ``exp(mean(log(eig(cov))))`` (geometric mean of the eigenvalues, ``det^(1/n)``); ``inf`` if not
+    positive definite."""
+    log_det = _log_det_pd(cov)
+    return math.inf if log_det is None else math.exp(log_det / np.shape(cov)[0])
 
 
 def pose_entropy(cov: np.ndarray) -> float:
-    """Differential entropy of a Gaussian, ``0.5 * log((2 pi e)^n det(cov))`` in nats (n = 3 for a 2D pose)."""
-    ev = _sym_eig(cov)
-    if not np.all(np.isfinite(ev)) or np.any(ev <= 0.0):
+    """Differential entropy of a Gaussian, ``0.5 * log((2 pi e)^n det(cov))`` in nats (n = 3 for a 2D pose); ``inf``
+    if not positive definite."""
+    log_det = _log_det_pd(cov)
+    if log_det is None:
         return math.inf
-    n = ev.size
-    return float(0.5 * (n * math.log(2.0 * math.pi * math.e) + np.sum(np.log(ev))))
+    return 0.5 * (np.shape(cov)[0] * math.log(2.0 * math.pi * math.e) + log_det)
 
 
 # --- maps ----------------------------------------------------------------------------------------------------

@@ -114,3 +114,23 @@ def test_ate_plain_and_aligned():
 
 def test_nees():
     assert metrics.nees(np.array([1.0, 0.0, 0.0]), np.diag([4.0, 1.0, 1.0])) == pytest.approx(0.25)
+
+
+def test_closed_form_3x3_agrees_with_the_eigenvalues():
+    rng = np.random.default_rng(0)
+    for k in range(300):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        ev = 10.0 ** rng.uniform(-9, 0, size=3)  # condition numbers up to 1e9: the cofactor det lost 9% here
+        cov = q @ np.diag(ev) @ q.T
+        cov[0, 1] += 1e-3 * ev.min()  # a slightly asymmetric input: both paths use the symmetric part
+        sym = 0.5 * (cov + cov.T)
+        ref = np.linalg.eigvalsh(sym)
+        assert metrics.d_optimality(cov) == pytest.approx(float(np.exp(np.mean(np.log(ref)))), rel=1e-6)
+        assert metrics.pose_entropy(cov) == pytest.approx(
+            0.5 * (3 * math.log(2 * math.pi * math.e) + float(np.sum(np.log(ref)))), abs=1e-6)
+    indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # det < 0 ...
+    assert metrics.d_optimality(indefinite) == math.inf
+    assert metrics.d_optimality(-np.eye(3)) == math.inf  # ... and det < 0 with a negative corner
+    assert metrics.d_optimality(np.diag([-1.0, -1.0, 1.0])) == math.inf  # det > 0 but not positive definite
+    assert metrics.pose_entropy(np.full((3, 3), np.nan)) == math.inf
+    assert metrics.d_optimality(np.diag([1.0, 4.0])) == pytest.approx(2.0)  # other sizes: the eigenvalue path
