@@ -378,6 +378,8 @@ def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) 
                                                                 "beside it")] = None,
           seed: Annotated[Optional[int], typer.Option(help="Seed of run 0 (run i: seed + i)")] = None,
           budget: Annotated[Optional[float], typer.Option(min=0.1, help="Simulated-time budget per run, s")] = None,
+          in_process: Annotated[bool, typer.Option("--in-process", help="Run sim and SLAM in this process, no "
+                                                   "router or services: the same runs, faster")] = False,
           connect: ConnectOpt = None, config: ConfigOpt = None, set_: SetOpt = None,
           record: RecordOpt = False, connect_viewer: ViewerOpt = None) -> None:
     """Evaluate an agent: N runs with the deterministic policy; summary and per-run metrics."""
@@ -395,7 +397,7 @@ def eval_(agent: Annotated[str, typer.Option(help="mc, ub (the shipped models/) 
     cfg, out = _recording(cfg, record, connect_viewer, out, "eval")
     try:
         report = evaluate(cfg, agent, map_name, runs, out, json_out, connect, reward.value if reward else None,
-                          echo=lambda m: console.print(m))
+                          in_process=in_process, echo=lambda m: console.print(m))
     except (AgentNotFound, ServiceUnavailable, ValueError) as exc:
         _fail(str(exc), 1)
     _print_table(f"daslam eval of {report['agent']} on {map_name}", report["summary"])

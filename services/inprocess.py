@@ -57,5 +57,11 @@ class InProcessWorld:
             raise RuntimeError("gather() without a send()")
         return out
 
+    def query_grid(self) -> msg.Grid:
+        """The SLAM's current grid, as the service answers ``slam/grid_now``."""
+        if self.slam is None:
+            raise RuntimeError("query_grid() needs the SLAM (with_slam=True)")
+        return self.slam.grid(-1)
+
     def close(self) -> None:
         self.sim.close()

@@ -96,6 +96,23 @@ def test_eval_writes_json_maps_and_trajectories(trained, tmp_path):
     assert (run0 / "map.png").stat().st_size > 1000
 
 
+def test_in_process_eval_gives_the_same_runs_as_over_zenoh(trained, tmp_path):
+    args = ("eval", "--agent", str(trained / "model.zip"), "--map", "env1", "--runs", "2", "--budget", "6",
+            "--seed", "3")
+    over_zenoh = daslam(*args, "--json", "zenoh.json", tmp=tmp_path)
+    in_process = daslam(*args, "--in-process", "--out", "ip", "--json", "ip.json", tmp=tmp_path)
+    assert over_zenoh.returncode == 0, over_zenoh.stdout + over_zenoh.stderr
+    assert in_process.returncode == 0, in_process.stdout + in_process.stderr
+    a, b = (json.loads((tmp_path / f).read_text())["runs"] for f in ("zenoh.json", "ip.json"))
+    for ra, rb in zip(a, b, strict=True):
+        ra.pop("wall_time_s"), rb.pop("wall_time_s")
+        assert ra == rb and ra["steps"] > 0
+    assert (tmp_path / "ip" / "run-01" / "map.png").is_file()  # the grid comes from the in-process SLAM
+    assert not (tmp_path / "ip" / "services").exists()  # and no services were started
+    refused = daslam(*args, "--in-process", "--connect", "tcp/127.0.0.1:1", tmp=tmp_path)
+    assert refused.returncode != 0 and "--in-process runs without services" in refused.stdout + refused.stderr
+
+
 def test_main_job_writes_a_png(trained, tmp_path):
     cfg = config_mod.load(overrides={"zenoh": {"router_endpoint": free_endpoint()}}, environ={})
     out = evaluate_mod.main_job(cfg, map_name="env2", agent=str(trained / "model.zip"), budget_s=3.0,

@@ -14,6 +14,7 @@ With ``--out`` every run leaves ``run-NN/map.yaml`` + ``map.pgm`` (the final SLA
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -184,8 +185,13 @@ def save_run(env, run_dir: Path, title: str = "") -> None:
 # --- daslam eval ---------------------------------------------------------------------------------------------
 def evaluate(cfg: DaslamConfig, agent: str, map_name: str, runs: int | None = None, out: Path | None = None,
              json_out: Path | None = None, connect: str | None = None, reward: str | None = None,
-             reuse_running: bool = True, echo=print) -> dict:
-    """``daslam eval``: ``runs`` runs of ``agent`` on ``map_name``; returns ``{"summary", "runs"}``."""
+             reuse_running: bool = True, in_process: bool = False, echo=print) -> dict:
+    """``daslam eval``: ``runs`` runs of ``agent`` on ``map_name``; returns ``{"summary", "runs"}``.
+
+    ``in_process`` runs the same sim and SLAM code in this process, with no router or services: the runs are
+    identical (they depend on the seeds only) and faster, but there is nothing to ``--connect`` to
+    or to record."""
+    from daslam.inprocess import InProcessWorld
     from daslam.supervisor import worlds_for
 
     from .env import ActiveSlamEnv
@@ -200,9 +206,13 @@ def evaluate(cfg: DaslamConfig, agent: str, map_name: str, runs: int | None = No
         write_resolved(cfg, out)
     results = []
     services_dir = out or Path("runs") / datetime.now().strftime("eval-%Y%m%d-%H%M%S")
-    with worlds_for(cfg, 1, connect, services_dir, reuse_running=reuse_running, echo=echo) as (endpoint, worlds):
+    if in_process and (connect is not None or cfg.record.enabled):
+        raise ValueError("--in-process runs without services: it cannot --connect to a router or --record them")
+    worlds_ctx = (contextlib.nullcontext((None, [cfg.world])) if in_process
+                  else worlds_for(cfg, 1, connect, services_dir, reuse_running=reuse_running, echo=echo))
+    with worlds_ctx as (endpoint, worlds):
         env = ActiveSlamEnv(router=endpoint, world=worlds[0], reward=kind, map=map_name, config=cfg,
-                            max_episode_steps=max_steps)
+                            max_episode_steps=max_steps, client=InProcessWorld(cfg) if in_process else None)
         try:
             if env.observation_space.shape != policy.observation_space.shape:
                 raise ValueError(f"{model_path} expects observations of shape {policy.observation_space.shape}, "
