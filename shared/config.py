@@ -184,6 +184,9 @@ class TrainConfig(Section):
     progress_bar: bool = True
     reset_policy_head: bool = Field(False, description="On --resume, re-initialise the policy's last layer (nearly "
                                     "uniform) and keep the features and critic: escapes a saturated policy")
+    policy_head_scale: float = Field(
+        1.0, gt=0, le=1, description="On --resume, multiply the policy's last layer by this: below 1 it softens a "
+        "saturated policy (its logit gaps shrink by this factor) and keeps its deterministic choices")
 
 
 class EvalConfig(Section):

@@ -180,3 +180,24 @@ def test_reset_policy_head_makes_a_saturated_policy_uniform_and_keeps_the_rest()
     assert torch.equal(model.policy.predict_values(obs).detach(), value_before)
     assert not any(p in model.policy.optimizer.state for p in model.policy.action_net.parameters())
     model.learn(64)  # and it still trains
+
+
+def test_scale_policy_head_softens_a_saturated_policy_and_keeps_its_choices():
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+
+    from daslam.agent.train import scale_policy_head
+
+    env = gym.make("CartPole-v1")
+    model = PPO("MlpPolicy", env, device="cpu", seed=0, n_steps=64, batch_size=32, n_epochs=1)
+    model.learn(64)
+    with torch.no_grad():
+        model.policy.action_net.weight.mul_(400.0)  # saturated: the chosen action at probability ~1
+    obs = torch.as_tensor(np.stack([env.observation_space.sample() for _ in range(64)]))
+    before = model.policy.get_distribution(obs).distribution
+    scale_policy_head(model, 0.1)
+    after = model.policy.get_distribution(obs).distribution
+    assert torch.equal(before.probs.argmax(-1), after.probs.argmax(-1))  # the same deterministic policy
+    assert after.entropy().mean() > 2 * before.entropy().mean()  # but it explores again
+    assert not any(p in model.policy.optimizer.state for p in model.policy.action_net.parameters())

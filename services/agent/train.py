@@ -57,6 +57,9 @@ def train(cfg: DaslamConfig, out: Path | None = None, resume: Path | None = None
                 if tc.reset_policy_head:
                     reset_policy_head(model)
                     echo("policy head re-initialised (a uniform policy on the learnt features and critic)")
+                if tc.policy_head_scale != 1.0:
+                    scale_policy_head(model, tc.policy_head_scale)
+                    echo(f"policy head scaled by {tc.policy_head_scale} (softer, the same deterministic choices)")
             else:
                 model = PPO("MlpPolicy", env, seed=tc.seed, device="cpu", tensorboard_log=str(run_dir / "tb"),
                             verbose=0, **tc.ppo)
@@ -102,6 +105,18 @@ def reset_policy_head(model: PPO) -> None:
     head = model.policy.action_net
     torch.nn.init.orthogonal_(head.weight, gain=0.01)
     torch.nn.init.zeros_(head.bias)
+    for p in head.parameters():
+        model.policy.optimizer.state.pop(p, None)
+
+
+def scale_policy_head(model: PPO, factor: float) -> None:
+    """Multiply the policy's last layer by ``factor``: every logit gap shrinks by it, so a saturated softmax samples
+    its alternatives again while the deterministic (argmax) policy stays the same. Its optimiser moments go, as
+    in :func:`reset_policy_head`. The gentler remedy: the learnt behaviour is kept and only exploration returns."""
+    head = model.policy.action_net
+    with torch.no_grad():
+        head.weight.mul_(factor)
+        head.bias.mul_(factor)
     for p in head.parameters():
         model.policy.optimizer.state.pop(p, None)
 
