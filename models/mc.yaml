@@ -32,7 +32,7 @@ slam:
   min_points: 20
   match_resolution_m: 0.05
   match_sigma_m: 0.05
-  local_map_keyframes: 20
+  local_map_keyframes: 40
   local_map_radius_m: 22.0
   match_window_xy_m: 0.15
   match_window_theta_rad: 0.10471975511965978
@@ -43,6 +43,9 @@ slam:
   match_sd_floor_theta_rad: 0.005235987755982988
   match_sd_max_xy_m: 1.0
   match_sd_max_theta_rad: 0.5
+  submap_refresh_xy_m: 0.01
+  submap_refresh_theta_rad: 0.004363323129985824
+  submap_grow_margin_m: 5.0
   odom_sd_floor_xy_m: 0.01
   odom_sd_xy_per_m: 0.05
   odom_sd_floor_theta_rad: 0.017453292519943295
@@ -58,6 +61,9 @@ slam:
   loop_search_radius_m: 4.0
   loop_max_candidates: 2
   loop_every_keyframes: 1
+  loop_cooldown_keyframes: 2
+  loop_submap_stride: 10
+  loop_submap_cache: 24
   loop_submap_keyframes: 25
   loop_window_xy_m: 1.5
   loop_window_theta_rad: 0.3490658503988659
@@ -89,6 +95,9 @@ slam:
   grid_logodds_max: 3.5
   grid_rerender_delay_scans: 5
   grid_rerender_min_interval_scans: 50
+  grid_rerender_shift_m: 0.02
+  grid_rerender_shift_rad: 0.008726646259971648
+  grid_rerender_chunk_keyframes: 5
   grid_publish_every_frames: 10
 agent:
   reward: mc
@@ -97,16 +106,20 @@ agent:
   max_episode_steps: 1000
   step_timeout_s: 10.0
   entropy_scale_nats: 20.0
+  start: map
+  random_start_clearance_m: 0.4
 train:
   reward: mc
   map: env1
-  total_timesteps: 2000000
+  total_timesteps: 3000000
   worlds: 2
   seed: 0
   checkpoint_every_steps: 50000
-  ppo: {}
+  ppo:
+    ent_coef: 0.01
   torch_threads: 1
   progress_bar: false
+  reset_policy_head: false
 eval:
   runs: 10
   seed: 0
