@@ -187,7 +187,7 @@ class OccupancyMap:
         """A start pose drawn uniformly from the free cells, reachable from the first start pose, that are at
         least ``clearance_m`` from any solid cell, with a uniform yaw (training's random starts). Raises
         :class:`MapError` if no cell has that much clearance."""
-        cells = self._roomy_cells(round(float(clearance_m), 6))
+        cells = self._roomy_cells(float(clearance_m))
         if len(cells) == 0:
             raise MapError(f"map {self.name}: no reachable free cell has {clearance_m} m of clearance")
         row, col = cells[int(rng.integers(len(cells)))]
@@ -195,12 +195,9 @@ class OccupancyMap:
         return (float(x), float(y), float(rng.uniform(-math.pi, math.pi)))
 
     def _roomy_cells(self, clearance_m: float) -> np.ndarray:
-        cache = self.__dict__.setdefault("_roomy_cache", {})
-        if clearance_m not in cache:
-            row, col = self.cell_of(*self.start_poses[0][:2])
-            region = _component(self.free, row, col, _FOUR)
-            cache[clearance_m] = np.argwhere(region & (self.clearance_m() >= clearance_m))
-        return cache[clearance_m]
+        labels = self.free_component_labels
+        row, col = self.cell_of(*self.start_poses[0][:2])
+        return np.argwhere((labels == labels[row, col]) & (self.clearance_m() >= clearance_m))
 
     @cached_property
     def free_component_labels(self) -> np.ndarray:

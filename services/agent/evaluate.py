@@ -196,6 +196,8 @@ def evaluate(cfg: DaslamConfig, agent: str, map_name: str, runs: int | None = No
 
     from .env import ActiveSlamEnv
 
+    if in_process and (connect is not None or cfg.record.enabled):
+        raise ValueError("--in-process runs without services: it cannot --connect to a router or --record them")
     ec = cfg.eval
     runs = runs or ec.runs
     model_path, kind = resolve_agent(agent, reward)  # fail before starting anything
@@ -206,8 +208,6 @@ def evaluate(cfg: DaslamConfig, agent: str, map_name: str, runs: int | None = No
         write_resolved(cfg, out)
     results = []
     services_dir = out or Path("runs") / datetime.now().strftime("eval-%Y%m%d-%H%M%S")
-    if in_process and (connect is not None or cfg.record.enabled):
-        raise ValueError("--in-process runs without services: it cannot --connect to a router or --record them")
     worlds_ctx = (contextlib.nullcontext((None, [cfg.world])) if in_process
                   else worlds_for(cfg, 1, connect, services_dir, reuse_running=reuse_running, echo=echo))
     with worlds_ctx as (endpoint, worlds):

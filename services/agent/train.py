@@ -105,8 +105,7 @@ def reset_policy_head(model: PPO) -> None:
     head = model.policy.action_net
     torch.nn.init.orthogonal_(head.weight, gain=0.01)
     torch.nn.init.zeros_(head.bias)
-    for p in head.parameters():
-        model.policy.optimizer.state.pop(p, None)
+    _forget_moments(model, head)
 
 
 def scale_policy_head(model: PPO, factor: float) -> None:
@@ -117,7 +116,12 @@ def scale_policy_head(model: PPO, factor: float) -> None:
     with torch.no_grad():
         head.weight.mul_(factor)
         head.bias.mul_(factor)
-    for p in head.parameters():
+    _forget_moments(model, head)
+
+
+def _forget_moments(model: PPO, module: torch.nn.Module) -> None:
+    """Drop Adam's moments of ``module``'s parameters: they describe the layer as it was."""
+    for p in module.parameters():
         model.policy.optimizer.state.pop(p, None)
 
 
