@@ -193,11 +193,15 @@ def test_scale_policy_head_softens_a_saturated_policy_and_keeps_its_choices():
     model = PPO("MlpPolicy", env, device="cpu", seed=0, n_steps=64, batch_size=32, n_epochs=1)
     model.learn(64)
     with torch.no_grad():
-        model.policy.action_net.weight.mul_(400.0)  # saturated: the chosen action at probability ~1
-    obs = torch.as_tensor(np.stack([env.observation_space.sample() for _ in range(64)]))
+        model.policy.action_net.weight.mul_(10.0)
+        model.policy.action_net.bias.copy_(torch.tensor([12.0, 0.0]))  # saturated: action 0 at probability ~1
+    obs = torch.randn(64, 4, generator=torch.Generator().manual_seed(0))  # CartPole-scale states, seeded
     before = model.policy.get_distribution(obs).distribution
     scale_policy_head(model, 0.1)
     after = model.policy.get_distribution(obs).distribution
+    gap = lambda d: d.logits[:, 0] - d.logits[:, 1]  # noqa: E731
+    assert torch.allclose(gap(after), 0.1 * gap(before), atol=1e-5)  # every logit gap shrinks by the factor
     assert torch.equal(before.probs.argmax(-1), after.probs.argmax(-1))  # the same deterministic policy
-    assert after.entropy().mean() > 2 * before.entropy().mean()  # but it explores again
+    assert before.probs.max(-1).values.min() > 0.99  # it was saturated ...
+    assert after.entropy().mean() > 2 * before.entropy().mean()  # ... and explores again
     assert not any(p in model.policy.optimizer.state for p in model.policy.action_net.parameters())
