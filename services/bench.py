@@ -78,6 +78,45 @@ def pong_main(endpoint: str) -> None:
         pub.undeclare()
 
 
+def os_wakeup_rtt(rounds: int = 3000) -> dict:
+    """Median round trip of one byte between two processes over pipes (microseconds): two wake-ups of a blocked
+    process and nothing else, the floor under every hop of the pipeline. On a VM whose idle vCPUs halt at once,
+    this is where the wake-up cost shows."""
+    import os
+    import subprocess
+    import sys
+
+    echo = "import os\nwhile (b := os.read(0, 1)) != b'q':\n    os.write(1, b)"
+    proc = subprocess.Popen([sys.executable, "-c", echo], stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+    w, r = proc.stdin.fileno(), proc.stdout.fileno()
+    times = []
+    try:
+        for i in range(rounds + 100):
+            t0 = time.perf_counter()
+            os.write(w, b"x")
+            os.read(r, 1)
+            if i >= 100:
+                times.append(time.perf_counter() - t0)
+        os.write(w, b"q")
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return {"os_wakeup_rtt_us": 1e6 * statistics.median(times)}
+
+
+def cpu_idle_poll_ns() -> dict:
+    """The guest's halt-poll time (``/sys/module/haltpoll/parameters/guest_halt_poll_ns``; None without the
+    cpuidle-haltpoll driver): how long an idle vCPU spins before it halts, which sets what a wake-up costs."""
+    from pathlib import Path
+
+    path = Path("/sys/module/haltpoll/parameters/guest_halt_poll_ns")
+    try:
+        return {"cpu_idle_poll_ns": int(path.read_text())}
+    except (OSError, ValueError):
+        return {"cpu_idle_poll_ns": None}
+
+
 def zenoh_rtt(endpoint: str, rounds: int = 2000) -> dict:
     """Median round trip of a small message between two processes through the router (microseconds)."""
     import queue
@@ -117,14 +156,17 @@ def zenoh_rtt(endpoint: str, rounds: int = 2000) -> dict:
 
 
 # --- compute limits ------------------------------------------------------------------------------------------
-def vec_steps_per_s(venv, steps: int, warmup_steps: int = 200, on_step=None) -> float:
+def vec_steps_per_s(venv, steps: int, warmup_steps: int = 200, on_step=None, on_start=None) -> float:
     """Aggregate steps/s of random paper actions through ``venv`` (resets included, after a warm-up that fills the
-    JIT and map caches and Zenoh's routes); ``on_step(done)`` runs after each vector step."""
+    JIT and map caches and Zenoh's routes); ``on_start()`` runs when the timed part starts, ``on_step(done)`` after
+    each vector step."""
     worlds = venv.num_envs
     rng = np.random.default_rng(0)
     venv.reset()
     for _ in range(max(1, warmup_steps // worlds)):
         venv.step(rng.integers(0, 3, worlds))
+    if on_start is not None:
+        on_start()
     done, t0 = 0, time.perf_counter()
     while done < steps:
         venv.step(rng.integers(0, 3, worlds))
@@ -188,6 +230,19 @@ def _service_pids(launch) -> dict[str, int]:
     return {p.name: p.popen.pid for p in launch.procs}
 
 
+def _cpu_s(pids: dict[str, int]) -> dict[str, float]:
+    """CPU seconds (user + system) used so far by each process, and by this one as ``agent``."""
+    import os
+
+    import psutil
+
+    out = {}
+    for name, pid in {**pids, "agent": os.getpid()}.items():
+        t = psutil.Process(pid).cpu_times()
+        out[name] = t.user + t.system
+    return out
+
+
 def _rss_mb(pids: dict[str, int]) -> dict[str, float]:
     import os
 
@@ -200,7 +255,10 @@ def _rss_mb(pids: dict[str, int]) -> dict[str, float]:
 
 def lockstep(cfg: DaslamConfig, worlds: int, steps: int, run_dir, rss_every: int = 0) -> dict:
     """Aggregate lock-step steps/s through the VecEnv over ``worlds`` worlds (router, sim and SLAM processes),
-    random paper actions on env1, resets included. With ``rss_every``, also the services' memory over time."""
+    random paper actions on env1, resets included. With ``rss_every``, also the services' memory over time.
+    ``cpu_us_per_step``: CPU time per aggregate step of each process over the timed part (the agent is this
+    process: the env adapter and the random policy); their sum against the wall time per step tells a pipeline
+    that waits from one that computes."""
     from daslam.agent.vec_env import ZenohVecEnv, world_ids
     from daslam.launch import Launch, free_endpoint
 
@@ -219,11 +277,16 @@ def lockstep(cfg: DaslamConfig, worlds: int, steps: int, run_dir, rss_every: int
             if rss_every and done % rss_every < worlds:
                 rss.append((done, _rss_mb(_service_pids(launch))))
 
+        cpu0: dict[str, float] = {}
         try:
-            rate = vec_steps_per_s(venv, steps, on_step=sample_rss)
+            rate = vec_steps_per_s(venv, steps, on_step=sample_rss,
+                                   on_start=lambda: cpu0.update(_cpu_s(_service_pids(launch))))
+            cpu1 = _cpu_s(_service_pids(launch))
+            done = steps + (-steps) % worlds  # vec_steps_per_s counts whole vector steps
+            cpu = {name: 1e6 * (cpu1[name] - cpu0[name]) / done for name in cpu1}
         finally:
             venv.close()
-    return {"steps_per_s": rate, "rss": rss}
+    return {"steps_per_s": rate, "rss": rss, "cpu_us_per_step": cpu}
 
 
 def rss_summary(samples: list[tuple[int, dict[str, float]]]) -> dict:
@@ -347,6 +410,7 @@ def run_all(cfg: DaslamConfig, quick: bool, work_dir, plots_dir=None, echo=print
         if k == 1:
             fig.update(rss_summary(res["rss"]))
             fig["rss_after_steps"] = n
+            fig["cpu_us_per_step_1world"] = res["cpu_us_per_step"]
     fig["transport_efficiency"] = fig["lockstep_steps_per_s_1world"] / fig["inprocess_steps_per_s"]
     fig["transport_overhead_us"] = 1e6 * (1 / fig["lockstep_steps_per_s_1world"] - 1 / fig["inprocess_steps_per_s"])
     from daslam.launch import Launch, free_endpoint
@@ -357,6 +421,8 @@ def run_all(cfg: DaslamConfig, quick: bool, work_dir, plots_dir=None, echo=print
         launch.wait_ready()
         fig.update(stage("Zenoh round trip", zenoh_rtt, rcfg.zenoh.router_endpoint))
     fig["transport_overhead_over_rtt"] = fig["transport_overhead_us"] / fig["zenoh_rtt_us"]
+    fig.update(stage("OS wake-up round trip", os_wakeup_rtt))
+    fig.update(cpu_idle_poll_ns())
     train_steps = 4096 if quick else 16384
     fig.update(stage("PPO learner ceiling", learner_ceiling, train_steps))
     fig.update(stage("PPO training, 2 worlds", train_throughput, cfg, train_steps, work_dir / "train"))

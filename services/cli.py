@@ -232,6 +232,8 @@ def bench(quick: Annotated[bool, typer.Option(help="Shorter runs (same keys, wit
     table.add_column("value", justify="right")
     for k, v in figures.items():
         if k not in ("machine", "notes"):
+            if isinstance(v, dict):
+                v = {name: round(x, 1) if isinstance(x, float) else x for name, x in v.items()}
             table.add_row(k, f"{v:.3f}" if isinstance(v, float) else str(v))
     Console().print(table)
     for note in figures["notes"]:
