@@ -106,20 +106,21 @@ agent:
   max_episode_steps: 1000
   step_timeout_s: 10.0
   entropy_scale_nats: 20.0
-  start: map
+  start: random
   random_start_clearance_m: 0.4
 train:
   reward: ub
   map: env1
-  total_timesteps: 3000000
+  total_timesteps: 4000000
   worlds: 2
-  seed: 0
-  checkpoint_every_steps: 50000
+  seed: 2
+  checkpoint_every_steps: 16384
   ppo:
     ent_coef: 0.01
   torch_threads: 1
   progress_bar: false
-  reset_policy_head: true
+  reset_policy_head: false
+  policy_head_scale: 1.0
 eval:
   runs: 10
   seed: 0
