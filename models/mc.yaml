@@ -113,13 +113,14 @@ train:
   map: env1
   total_timesteps: 3000000
   worlds: 2
-  seed: 0
-  checkpoint_every_steps: 50000
+  seed: 1
+  checkpoint_every_steps: 16384
   ppo:
     ent_coef: 0.01
   torch_threads: 1
   progress_bar: false
   reset_policy_head: false
+  policy_head_scale: 1.0
 eval:
   runs: 10
   seed: 0
