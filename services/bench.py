@@ -78,6 +78,20 @@ def pong_main(endpoint: str) -> None:
         pub.undeclare()
 
 
+def _median_round_trip_us(send, receive, rounds: int, warmup: int = 100) -> float:
+    """Median of ``rounds`` timed ``send(); receive()`` round trips after ``warmup`` untimed ones (microseconds)."""
+    for _ in range(warmup):
+        send()
+        receive()
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        send()
+        receive()
+        times.append(time.perf_counter() - t0)
+    return 1e6 * statistics.median(times)
+
+
 def os_wakeup_rtt(rounds: int = 3000) -> dict:
     """Median round trip of one byte between two processes over pipes (microseconds): two wake-ups of a blocked
     process and nothing else, the floor under every hop of the pipeline. On a VM whose idle vCPUs halt at once,
@@ -89,20 +103,14 @@ def os_wakeup_rtt(rounds: int = 3000) -> dict:
     echo = "import os\nwhile (b := os.read(0, 1)) != b'q':\n    os.write(1, b)"
     proc = subprocess.Popen([sys.executable, "-c", echo], stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
     w, r = proc.stdin.fileno(), proc.stdout.fileno()
-    times = []
     try:
-        for i in range(rounds + 100):
-            t0 = time.perf_counter()
-            os.write(w, b"x")
-            os.read(r, 1)
-            if i >= 100:
-                times.append(time.perf_counter() - t0)
+        rtt = _median_round_trip_us(lambda: os.write(w, b"x"), lambda: os.read(r, 1), rounds)
         os.write(w, b"q")
         proc.wait(10)
     finally:
         if proc.poll() is None:
             proc.kill()
-    return {"os_wakeup_rtt_us": 1e6 * statistics.median(times)}
+    return {"os_wakeup_rtt_us": rtt}
 
 
 def cpu_idle_poll_ns() -> dict:
@@ -137,13 +145,7 @@ def zenoh_rtt(endpoint: str, rounds: int = 2000) -> dict:
                                             congestion_control=zenoh.CongestionControl.BLOCK)
             sub = session.declare_subscriber(keys.bench_ping("pong"), lambda s: q.put(s.payload.to_bytes()))
             payload = bytes(64)
-            times = []
-            for i in range(rounds + 100):
-                t0 = time.perf_counter()
-                pub.put(payload)
-                q.get(timeout=5.0)
-                if i >= 100:  # warm-up
-                    times.append(time.perf_counter() - t0)
+            rtt = _median_round_trip_us(lambda: pub.put(payload), lambda: q.get(timeout=5.0), rounds)
             pub.put(b"stop")
             sub.undeclare()
             pub.undeclare()
@@ -152,7 +154,7 @@ def zenoh_rtt(endpoint: str, rounds: int = 2000) -> dict:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
-    return {"zenoh_rtt_us": 1e6 * statistics.median(times)}
+    return {"zenoh_rtt_us": rtt}
 
 
 # --- compute limits ------------------------------------------------------------------------------------------
@@ -273,17 +275,19 @@ def lockstep(cfg: DaslamConfig, worlds: int, steps: int, run_dir, rss_every: int
         launch.wait_ready()
         venv = ZenohVecEnv(cfg, ids, reward="mc", map="env1", seed=0)
 
-        def sample_rss(done: int) -> None:
+        last_done = [0]
+
+        def on_step(done: int) -> None:
+            last_done[0] = done
             if rss_every and done % rss_every < worlds:
                 rss.append((done, _rss_mb(_service_pids(launch))))
 
         cpu0: dict[str, float] = {}
         try:
-            rate = vec_steps_per_s(venv, steps, on_step=sample_rss,
+            rate = vec_steps_per_s(venv, steps, on_step=on_step,
                                    on_start=lambda: cpu0.update(_cpu_s(_service_pids(launch))))
             cpu1 = _cpu_s(_service_pids(launch))
-            done = steps + (-steps) % worlds  # vec_steps_per_s counts whole vector steps
-            cpu = {name: 1e6 * (cpu1[name] - cpu0[name]) / done for name in cpu1}
+            cpu = {name: 1e6 * (cpu1[name] - cpu0[name]) / last_done[0] for name in cpu1}
         finally:
             venv.close()
     return {"steps_per_s": rate, "rss": rss, "cpu_us_per_step": cpu}
